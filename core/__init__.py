@@ -1,0 +1,1 @@
+"""bpda-slam core: the pure, headless BPDA-GMM estimator (DESIGN.md §1-§5)."""

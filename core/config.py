@@ -1,0 +1,181 @@
+"""Configuration: one pydantic model per DESIGN.md section, defaults in one place.
+
+The starting defaults are DESIGN.md §2 "Starting defaults"; the benchmark's sensitivity study
+(docs/benchmarks.md) is where any change of default is justified. ``Config.model_dump()`` is the
+resolved configuration written into every run log and export.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .types import BackendMode
+
+
+class ConfigError(ValueError):
+    """An unknown key or an invalid value in a configuration or ``--set`` override."""
+
+
+class Strategy(enum.Enum):
+    """The association strategies of DESIGN.md §4."""
+
+    BPDA_GMM = "bpda-gmm"
+    ORACLE = "oracle"
+    NN = "nn"
+    JCBB = "jcbb"
+    PDA_FIXED = "pda-fixed"
+    MAXMIX_FIXED = "maxmix-fixed"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, use_enum_values=False)
+
+
+class FrontendConfig(_Section):
+    """Association of one detection (DESIGN.md §2.1-§2.4, §2.6)."""
+
+    alpha: float = Field(1.0, gt=0, description="CRP concentration (weight of 'new')")
+    use_crp: bool = Field(True, description="False: fixed null weight instead of the CRP prior")
+    fixed_null_weight: float = Field(
+        0.1, gt=0, lt=1, description="prior weight of 'new' when the CRP is off (pda/maxmix)"
+    )
+    gate_probability: float = Field(0.99, gt=0, lt=1)
+    semantic_gate: float = Field(0.05, ge=0, le=1)
+    sigma_new: float = Field(2.0, gt=0, description="std of the base measure G0 (m)")
+    a0: float = Field(0.5, gt=0, description="Dirichlet prior pseudo-count per class")
+    pose_inflation: float = Field(0.01, ge=0, description="isotropic m^2 added to Rw")
+    min_component_weight: float = Field(0.05, ge=0, le=1)
+    confusion: list[list[float]] | None = Field(
+        None, description="optional KxK classifier confusion C[true, predicted] for c_ij"
+    )
+    follow_radius_margin: float = Field(
+        5.0, ge=0, description="m beyond the sensor range within which means follow the back-end"
+    )
+
+
+class TemperingConfig(_Section):
+    """Ambiguity-triggered alpha-divergence tempering (DESIGN.md §2.5)."""
+
+    enabled: bool = True
+    ambiguity_entropy: float = Field(0.6, ge=0, le=1)
+    ambiguity_ratio: float = Field(3.0, ge=1)
+    tempering_alpha: float = Field(2.0, ge=1)
+    tempering_alpha_max: float = Field(8.0, ge=1)
+    alpha_step: float = Field(2.0, gt=1, description="multiplicative step of alpha_t")
+
+
+class LandmarkConfig(_Section):
+    """Confirmation of landmarks (DESIGN.md §2.7)."""
+
+    min_observations: float = Field(3.0, gt=0)
+    tentative_timeout: int = Field(10, ge=1)
+
+
+class BackendConfig(_Section):
+    """iSAM2 back-end with max-mixture semantic factors (DESIGN.md §3)."""
+
+    mode: BackendMode = BackendMode.COUPLED
+    null_sigma_scale: float = Field(30.0, gt=1)
+    null_weight_floor: float = Field(0.01, gt=0, lt=1)
+    min_observations_to_couple: float = Field(3.0, ge=0)
+    prior_sigma_rot: float = Field(1e-3, gt=0, description="rad, prior on X(0)")
+    prior_sigma_trans: float = Field(1e-3, gt=0, description="m, prior on X(0)")
+    relinearize_threshold: float = Field(0.01, gt=0)
+    relinearize_skip: int = Field(1, ge=1)
+    final_max_iterations: int = Field(20, ge=0)
+    final_tolerance: float = Field(1e-5, gt=0, description="m/rad change that ends iteration")
+    recovery_prior_sigma: float = Field(10.0, gt=0, description="weak prior used on recovery")
+
+
+class MetricsConfig(_Section):
+    """Evaluation (DESIGN.md §5)."""
+
+    match_radius: float = Field(1.0, gt=0)
+
+
+class Config(_Section):
+    """The whole configuration of a run."""
+
+    strategy: Strategy = Strategy.BPDA_GMM
+    seed: int = 0
+    frontend: FrontendConfig = Field(default_factory=FrontendConfig)
+    tempering: TemperingConfig = Field(default_factory=TemperingConfig)
+    landmarks: LandmarkConfig = Field(default_factory=LandmarkConfig)
+    backend: BackendConfig = Field(default_factory=BackendConfig)
+    metrics: MetricsConfig = Field(default_factory=MetricsConfig)
+
+    def resolved(self) -> dict[str, Any]:
+        """The JSON-serialisable resolved configuration (written with every result)."""
+        return self.model_dump(mode="json")
+
+
+def _parse_scalar(text: str) -> Any:
+    import yaml
+
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def apply_overrides(config: Config, overrides: dict[str, Any] | list[str]) -> Config:
+    """Return a copy of ``config`` with dotted-key overrides applied.
+
+    ``overrides`` is a mapping ``{"tempering.enabled": False}`` or ``--set`` strings
+    ``["tempering.enabled=false"]``. An unknown key raises :class:`ConfigError` naming it.
+    """
+    if isinstance(overrides, list):
+        pairs: dict[str, Any] = {}
+        for item in overrides:
+            if "=" not in item:
+                raise ConfigError(f"override {item!r}: expected key=value")
+            key, value = item.split("=", 1)
+            pairs[key.strip()] = _parse_scalar(value.strip())
+        overrides = pairs
+    data = config.model_dump(mode="json")
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node: Any = data
+        for i, part in enumerate(parts):
+            if not isinstance(node, dict) or part not in node:
+                raise ConfigError(f"unknown configuration key {key!r}")
+            if i == len(parts) - 1:
+                node[part] = value
+            else:
+                node = node[part]
+    return load_config(data)
+
+
+def load_config(data: dict[str, Any] | None = None) -> Config:
+    """Validate a configuration mapping (from YAML, JSON or a run log)."""
+    from pydantic import ValidationError
+
+    try:
+        return Config.model_validate(data or {})
+    except ValidationError as exc:
+        msgs = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
+        )
+        raise ConfigError(f"invalid configuration: {msgs}") from exc
+
+
+def load_config_file(path: str) -> Config:
+    """Load a YAML or JSON configuration file."""
+    import yaml
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = yaml.safe_load(fh) or {}
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read configuration: {exc}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    try:
+        return load_config(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc

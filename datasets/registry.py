@@ -1,0 +1,79 @@
+"""Data set names to frame sources: ``sim:<preset>?k=v``, scenario ``.mcap`` paths, and the
+registered real data sets. ``bpda-slam datasets`` lists every entry with one line each."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from urllib.parse import parse_qsl, urlsplit
+
+from .base import InMemoryDataset
+
+
+class DatasetError(ValueError):
+    """An unknown data set name or a bad parameter in a data set spec."""
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    name: str
+    description: str
+    has_ground_truth: bool
+
+
+_FAMILIES: dict[str, tuple[Callable[[str, dict[str, str]], InMemoryDataset], Callable[[], list[DatasetInfo]]]] = {}
+
+
+def register_family(
+    prefix: str,
+    opener: Callable[[str, dict[str, str]], InMemoryDataset],
+    lister: Callable[[], list[DatasetInfo]],
+) -> None:
+    """Register a family of data sets named ``prefix:<name>`` (or ``prefix`` alone)."""
+    _FAMILIES[prefix] = (opener, lister)
+
+
+def _load_builtin_families() -> None:
+    if "sim" not in _FAMILIES:
+        from .sim import presets
+
+        register_family("sim", presets.open_preset, presets.list_presets)
+
+
+def parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
+    """Split ``sim:aliased?seed=3&landmarks=400`` into ``("sim", "aliased", {...})``."""
+    parts = urlsplit(spec)
+    base = spec.split("?", 1)[0]
+    params = dict(parse_qsl(parts.query, keep_blank_values=True)) if "?" in spec else {}
+    family, _, name = base.partition(":")
+    return family, name, params
+
+
+def open_dataset(spec: str, seed: int | None = None) -> InMemoryDataset:
+    """Open a data set by registered name or scenario-file path.
+
+    ``seed`` (when given) overrides a ``seed`` parameter of simulated worlds.
+    """
+    if spec.endswith(".mcap") or os.path.isdir(spec) or os.path.exists(spec):
+        from .scenario import read_scenario
+
+        return read_scenario(spec)
+    _load_builtin_families()
+    family, name, params = parse_spec(spec)
+    if seed is not None:
+        params["seed"] = str(seed)
+    if family not in _FAMILIES:
+        known = ", ".join(sorted(_FAMILIES))
+        raise DatasetError(f"unknown data set {spec!r} (families: {known}; or a .mcap path)")
+    opener, _ = _FAMILIES[family]
+    return opener(name, params)
+
+
+def list_datasets() -> list[DatasetInfo]:
+    """Every registered data set, one entry each."""
+    _load_builtin_families()
+    out: list[DatasetInfo] = []
+    for _, lister in _FAMILIES.values():
+        out.extend(lister())
+    return out
