@@ -156,9 +156,7 @@ def load_config(data: dict[str, Any] | None = None) -> Config:
     try:
         return Config.model_validate(data or {})
     except ValidationError as exc:
-        msgs = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
-        )
+        msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
         raise ConfigError(f"invalid configuration: {msgs}") from exc
 
 

@@ -49,6 +49,7 @@ class Decision(enum.Enum):
 
     EXISTING = "existing"  # associated (softly) to existing landmark(s); dominant one recorded
     NEW = "new"  # a landmark was born from it
+    REJECTED = "rejected"  # judged a false positive (oracle) or its landmark was discarded
     SKIPPED = "skipped"  # malformed detection, not used
 
 
@@ -142,7 +143,9 @@ class Detection:
         if not np.all(np.isfinite(probs)):
             raise TypesError("class_probs: contains NaN or infinite values")
         if np.any(probs < 0) or abs(float(probs.sum()) - 1.0) > 1e-3:
-            raise TypesError(f"class_probs: must be non-negative and sum to 1 (sum {probs.sum():.6g})")
+            raise TypesError(
+                f"class_probs: must be non-negative and sum to 1 (sum {probs.sum():.6g})"
+            )
         object.__setattr__(self, "position", pos)
         object.__setattr__(self, "covariance", 0.5 * (cov + cov.T))
         object.__setattr__(self, "class_probs", probs / probs.sum())

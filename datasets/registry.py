@@ -22,7 +22,9 @@ class DatasetInfo:
     has_ground_truth: bool
 
 
-_FAMILIES: dict[str, tuple[Callable[[str, dict[str, str]], InMemoryDataset], Callable[[], list[DatasetInfo]]]] = {}
+_FAMILIES: dict[
+    str, tuple[Callable[[str, dict[str, str]], InMemoryDataset], Callable[[], list[DatasetInfo]]]
+] = {}
 
 
 def register_family(

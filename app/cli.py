@@ -1,0 +1,217 @@
+"""The ``bpda-slam`` command line: a thin layer that parses, imports lazily and calls the
+library functions in ``bpda_slam.app.run`` (STYLE.md)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(
+    help="BPDA-GMM semantic SLAM: Bayesian growing-map data association, run logs and a "
+    "browser viewer.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+METRIC_ROWS = [
+    ("ate_rmse", "ATE RMSE (m, converged, unaligned)"),
+    ("ate_rmse_aligned", "ATE RMSE (m, SE(3)-aligned)"),
+    ("rpe_trans_rmse", "RPE trans RMSE (m/frame)"),
+    ("landmark_f1", "landmark F1"),
+    ("landmark_precision", "landmark precision"),
+    ("landmark_recall", "landmark recall"),
+    ("num_landmarks", "landmarks (confirmed)"),
+    ("num_gt_landmarks", "ground-truth landmarks"),
+    ("duplicate_landmarks", "duplicates"),
+    ("association_accuracy", "association accuracy"),
+    ("ari", "ARI"),
+    ("frames", "frames"),
+    ("detections", "detections"),
+    ("skipped_detections", "skipped detections"),
+    ("backend_recoveries", "back-end recoveries"),
+    ("runtime_s", "runtime (s)"),
+    ("frames_per_s", "frames/s"),
+    ("frontend_ms_p95", "front-end ms p95"),
+    ("backend_ms_p95", "back-end ms p95"),
+]
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+def print_metrics(metrics: dict, title: str) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False)
+    for key, label in METRIC_ROWS:
+        if key in metrics:
+            v = metrics[key]
+            table.add_row(
+                label, "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+            )
+    Console(stderr=False).print(table)
+
+
+@app.command("datasets")
+def datasets_cmd() -> None:
+    """List every registered data set, one line each."""
+    from bpda_slam.datasets.registry import list_datasets
+
+    for info in list_datasets():
+        gt = "gt" if info.has_ground_truth else "--"
+        typer.echo(f"{info.name:<24} {gt}  {info.description}")
+
+
+@app.command("simulate")
+def simulate_cmd(
+    preset: Annotated[
+        str, typer.Argument(help="preset name, e.g. aliased or sim:office?landmarks=80")
+    ],
+    output: Annotated[Path, typer.Option("-o", "--output", help="scenario .mcap to write")],
+    seed: Annotated[int | None, typer.Option(help="random seed")] = None,
+) -> None:
+    """Simulate a world and write it as a scenario file (DESIGN.md §6)."""
+    from bpda_slam.datasets.registry import DatasetError, open_dataset
+    from bpda_slam.datasets.scenario import write_scenario
+
+    spec = preset if preset.startswith("sim:") else f"sim:{preset}"
+    try:
+        ds = open_dataset(spec, seed=seed)
+    except DatasetError as exc:
+        _fail(str(exc))
+    write_scenario(ds, output)
+    n_det = sum(len(f.detections) for f in ds)
+    typer.echo(
+        f"wrote {output}: {len(ds)} frames, {n_det} detections, {len(ds.class_names)} classes"
+    )
+
+
+def _report_skips(ds: object) -> None:
+    skipped = getattr(ds, "skipped_detections", 0)
+    if skipped:
+        typer.secho(f"skipped {skipped} malformed detection(s):", fg=typer.colors.YELLOW, err=True)
+        for item in (getattr(ds, "extra", {}) or {}).get("skipped", [])[:20]:
+            typer.echo(
+                f"  frame {item.get('frame')} detection {item.get('index')}: "
+                f"{item.get('field')}: {item.get('reason')}",
+                err=True,
+            )
+    truncated = (getattr(ds, "extra", {}) or {}).get("truncated")
+    if truncated:
+        typer.secho(f"warning: {truncated}", fg=typer.colors.YELLOW, err=True)
+
+
+@app.command("run")
+def run_cmd(
+    dataset: Annotated[
+        str, typer.Argument(help="sim:<preset>[?k=v], a registered name, or a scenario .mcap")
+    ],
+    strategy: Annotated[
+        str | None, typer.Option(help="bpda-gmm | oracle | nn | jcbb | pda-fixed | maxmix-fixed")
+    ] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="YAML configuration file")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="override, e.g. tempering.enabled=false")
+    ] = None,
+    export: Annotated[
+        Path | None, typer.Option(help="write the result export (JSON, DESIGN.md §6)")
+    ] = None,
+    trajectory_tum: Annotated[
+        Path | None, typer.Option("--trajectory-tum", help="write the trajectory in TUM format")
+    ] = None,
+    metrics_json: Annotated[
+        str | None,
+        typer.Option("--metrics-json", help="write metrics JSON to FILE or - for stdout"),
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="seed of simulated worlds")] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar or table")] = False,
+) -> None:
+    """Run an association strategy over a data set and print its metrics."""
+    from bpda_slam.app.run import RunError, build_config, run, write_export, write_tum
+    from bpda_slam.app.sinks import ProgressSink
+    from bpda_slam.core.config import ConfigError
+    from bpda_slam.datasets.registry import DatasetError, open_dataset
+
+    try:
+        cfg = build_config(
+            strategy=strategy,
+            config_file=str(config) if config else None,
+            overrides=set_ or [],
+            seed=seed,
+        )
+        ds = open_dataset(dataset, seed=seed)
+    except (ConfigError, RunError, DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    sinks = [] if quiet else [ProgressSink(f"{cfg.strategy.value} on {ds.name}")]
+    try:
+        outcome = run(ds, cfg, sinks)
+    except ValueError as exc:
+        _fail(str(exc))
+    if export:
+        write_export(outcome.summary, export)
+    if trajectory_tum:
+        write_tum(outcome.summary, trajectory_tum)
+    _report_skips(ds)
+    if metrics_json == "-":
+        sys.stdout.write(json.dumps(outcome.metrics, indent=2) + "\n")
+    else:
+        if metrics_json:
+            Path(metrics_json).write_text(json.dumps(outcome.metrics, indent=2), encoding="utf-8")
+        if not quiet:
+            print_metrics(outcome.metrics, f"{cfg.strategy.value} on {ds.name}")
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    result: Annotated[Path, typer.Argument(help="result export JSON written by run --export")],
+    scenario: Annotated[
+        str, typer.Option("--scenario", help="the scenario (.mcap or name) it ran on")
+    ],
+    metrics_json: Annotated[str | None, typer.Option("--metrics-json", help="FILE or -")] = None,
+) -> None:
+    """Compute the metrics of an exported result against a scenario's ground truth."""
+    from bpda_slam.app.run import RunError, compute_metrics, summary_from_export
+    from bpda_slam.datasets.registry import DatasetError, open_dataset
+
+    try:
+        ds = open_dataset(scenario)
+        summary, cfg = summary_from_export(result, ds)
+        metrics = compute_metrics(ds, summary, cfg)
+    except (RunError, DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    if metrics_json == "-":
+        sys.stdout.write(json.dumps(metrics, indent=2) + "\n")
+        return
+    if metrics_json:
+        Path(metrics_json).write_text(json.dumps(metrics, indent=2), encoding="utf-8")
+    print_metrics(metrics, f"{result.name} on {ds.name}")
+
+
+@app.command("demo")
+def demo_cmd(
+    dataset: Annotated[str, typer.Option(help="data set to run")] = "sim:office",
+) -> None:
+    """The main job on the built-in default: simulate the default world, run BPDA-GMM, print
+    the metrics."""
+    from bpda_slam.app.run import build_config, run
+    from bpda_slam.app.sinks import ProgressSink
+
+    cfg = build_config()
+    outcome = run(dataset, cfg, [ProgressSink(f"bpda-gmm on {dataset}")])
+    print_metrics(outcome.metrics, f"bpda-gmm on {dataset}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

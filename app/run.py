@@ -1,0 +1,218 @@
+"""Compose a data set, an estimator and sinks into a run; evaluate and export results.
+
+The CLI, the service, the benchmark and the tests all call these functions (STYLE.md: a thin
+CLI over library functions).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bpda_slam.core.config import Config, Strategy, apply_overrides, load_config_file
+from bpda_slam.core.estimator import Estimator
+from bpda_slam.core.geometry import T_from_quat, quat_from_T
+from bpda_slam.core.metrics import evaluate
+from bpda_slam.core.pipeline import run_pipeline
+from bpda_slam.core.types import Dataset, RunSummary, Sink
+from bpda_slam.datasets.registry import open_dataset
+
+
+class RunError(ValueError):
+    """A run could not be set up (bad strategy name, unreadable export, ...)."""
+
+
+@dataclass
+class RunOutcome:
+    dataset: Dataset
+    config: Config
+    summary: RunSummary
+    metrics: dict[str, Any]
+
+
+def build_config(
+    *,
+    strategy: str | None = None,
+    config_file: str | None = None,
+    overrides: Sequence[str] | dict[str, Any] | None = None,
+    seed: int | None = None,
+    base: Config | None = None,
+) -> Config:
+    """The resolved configuration: ``base`` (or defaults) < file < overrides < strategy/seed."""
+    config = base if base is not None else Config()
+    if config_file:
+        config = load_config_file(config_file)
+    if overrides:
+        config = apply_overrides(
+            config, list(overrides) if not isinstance(overrides, dict) else overrides
+        )
+    updates: dict[str, Any] = {}
+    if strategy is not None:
+        try:
+            updates["strategy"] = Strategy(strategy)
+        except ValueError as exc:
+            names = ", ".join(s.value for s in Strategy)
+            raise RunError(f"unknown strategy {strategy!r} (one of: {names})") from exc
+    if seed is not None:
+        updates["seed"] = seed
+    return config.model_copy(update=updates) if updates else config
+
+
+def compute_metrics(dataset: Dataset, summary: RunSummary, config: Config) -> dict[str, Any]:
+    """DESIGN.md §5 metrics of a finished run against the data set's ground truth."""
+    by_index = {f.index: f for f in dataset}
+    gt_T = None
+    if all(by_index[int(i)].T_world_body_gt is not None for i in summary.frames):
+        gt_T = np.stack([by_index[int(i)].T_world_body_gt for i in summary.frames])
+    gt_lm = dataset.ground_truth_landmarks
+    detection_gt = None
+    if any(d.has_gt for f in dataset for d in f.detections):
+        detection_gt = {
+            (f.index, i): d.gt_landmark
+            for f in dataset
+            for i, d in enumerate(f.detections)
+            if d.has_gt
+        }
+    lms = summary.landmarks
+    return evaluate(
+        est_T=summary.trajectory,
+        gt_T=gt_T,
+        est_landmark_ids=np.array([lm.id for lm in lms], dtype=np.int64),
+        est_landmark_pos=np.array([lm.mean for lm in lms]).reshape(-1, 3),
+        est_landmark_class=np.array(
+            [int(np.argmax(lm.class_counts)) for lm in lms], dtype=np.int64
+        ),
+        gt_landmark_ids=None if gt_lm is None else np.array([g.id for g in gt_lm], dtype=np.int64),
+        gt_landmark_pos=None
+        if gt_lm is None
+        else np.array([g.position for g in gt_lm]).reshape(-1, 3),
+        gt_landmark_class=None
+        if gt_lm is None
+        else np.array([g.class_index for g in gt_lm], dtype=np.int64),
+        assignments=summary.associations,
+        detection_gt=detection_gt,
+        match_radius=config.metrics.match_radius,
+        frontend_ms=summary.frontend_ms,
+        backend_ms=summary.backend_ms,
+        runtime_s=summary.runtime_s,
+        skipped_detections=summary.skipped_detections,
+        trajectory_label="converged",
+    )
+
+
+def run(
+    dataset: Dataset | str,
+    config: Config,
+    sinks: Sequence[Sink] = (),
+    *,
+    should_stop: Callable[[], bool] | None = None,
+) -> RunOutcome:
+    """Run ``config.strategy`` over ``dataset`` (a data set or a spec such as ``sim:office``)."""
+    ds = open_dataset(dataset) if isinstance(dataset, str) else dataset
+    estimator = Estimator(config, ds.class_names, ds.sensor)
+    summary = run_pipeline(ds, estimator, sinks, should_stop=should_stop)
+    metrics = compute_metrics(ds, summary, config)
+    metrics["backend_recoveries"] = summary.backend_recoveries
+    metrics.update({f"{k}_decisions": v for k, v in summary.extra.get("counts", {}).items()})
+    return RunOutcome(ds, config, summary, metrics)
+
+
+# ---------------------------------------------------------------------- export (DESIGN.md §6)
+def export_dict(summary: RunSummary) -> dict[str, Any]:
+    """The result export of DESIGN.md §6."""
+    return {
+        "trajectory": [
+            {
+                "frame": int(f),
+                "stamp": float(s),
+                "translation": T[:3, 3].tolist(),
+                "rotation": quat_from_T(T).tolist(),
+            }
+            for f, s, T in zip(summary.frames, summary.stamps, summary.trajectory, strict=True)
+        ],
+        "landmarks": [
+            {
+                "id": lm.id,
+                "position": np.asarray(lm.mean).tolist(),
+                "covariance": np.asarray(lm.covariance).reshape(-1).tolist(),
+                "class_probs": lm.class_probs.tolist(),
+                "count": lm.count,
+            }
+            for lm in summary.landmarks
+        ],
+        "associations": [
+            {"frame": int(f), "index": int(i), "landmark": None if j is None else int(j)}
+            for f, i, j in sorted(summary.associations)
+        ],
+        "config": summary.config,
+    }
+
+
+def write_export(summary: RunSummary, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(export_dict(summary)), encoding="utf-8")
+
+
+def write_tum(summary: RunSummary, path: str | Path) -> None:
+    """``stamp tx ty tz qx qy qz qw`` per line (TUM format, readable by evo)."""
+    lines = []
+    for s, T in zip(summary.stamps, summary.trajectory, strict=True):
+        q = quat_from_T(T)
+        lines.append(" ".join(f"{v:.9f}" for v in [s, *T[:3, 3], *q]))
+    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def summary_from_export(path: str | Path, dataset: Dataset) -> tuple[RunSummary, Config]:
+    """Rebuild what :func:`compute_metrics` needs from a result export (``bpda-slam evaluate``)."""
+    from bpda_slam.core.config import load_config
+    from bpda_slam.core.types import LandmarkState, LandmarkStatus
+
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RunError(f"{path}: cannot read result export: {exc}") from exc
+    try:
+        traj = data["trajectory"]
+        T = np.stack(
+            [T_from_quat(np.array(p["translation"]), np.array(p["rotation"])) for p in traj]
+        )
+        lms = tuple(
+            LandmarkState(
+                id=int(lm["id"]),
+                mean=np.asarray(lm["position"], dtype=float),
+                covariance=np.asarray(lm.get("covariance", np.eye(3).ravel()), dtype=float).reshape(
+                    3, 3
+                ),
+                class_counts=np.asarray(lm["class_probs"], dtype=float),
+                count=float(lm.get("count", 0.0)),
+                status=LandmarkStatus.CONFIRMED,
+                created_frame=0,
+                last_seen_frame=0,
+            )
+            for lm in data["landmarks"]
+        )
+        assoc = tuple(
+            (int(a["frame"]), int(a["index"]), a["landmark"]) for a in data["associations"]
+        )
+        config = load_config(data.get("config") or {})
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RunError(f"{path}: malformed result export: {exc}") from exc
+    summary = RunSummary(
+        frames=np.array([int(p["frame"]) for p in traj]),
+        stamps=np.array([float(p["stamp"]) for p in traj]),
+        trajectory=T,
+        online_trajectory=T,
+        landmarks=lms,
+        associations=assoc,
+        frontend_ms=np.zeros(0),
+        backend_ms=np.zeros(0),
+        skipped_detections=int(getattr(dataset, "skipped_detections", 0)),
+        backend_recoveries=0,
+        runtime_s=float("nan"),
+        config=data.get("config") or {},
+    )
+    return summary, config

@@ -1,0 +1,392 @@
+"""The online estimator: ``Estimator.step(frame) -> StepResult`` (DESIGN.md §2, §3; STYLE.md).
+
+Per frame: predict the pose from odometry, prepare the detections in the world frame, let the
+strategy score every detection's hypotheses through the joint gate, resolve per-frame
+exclusivity, apply births and closed-form updates to the semantic Gaussians, add one
+max-mixture semantic factor per detection to iSAM2, run the confirmation rule, update the
+back-end, and let the front-end means of the landmarks near the robot follow the back-end.
+No I/O happens here.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from .backend import Backend
+from .config import Config, Strategy
+from .crp import log_new_likelihood
+from .gating import GateResult, euclidean_gate_radius, gate_threshold, joint_gate
+from .landmarks import CONFIRMED, LandmarkMap
+from .strategies import DetectionInput, FrameContext, Hypotheses, make_strategy
+from .types import (
+    AssociationRecord,
+    BackendMode,
+    Candidate,
+    Decision,
+    Frame,
+    LandmarkState,
+    RunSummary,
+    SensorModel,
+    StepResult,
+    Timings,
+)
+
+
+class EstimatorError(ValueError):
+    """A frame the estimator cannot take (out of order, wrong number of classes)."""
+
+
+class Estimator:
+    """BPDA-GMM (or a baseline of DESIGN.md §4) over a stream of frames."""
+
+    def __init__(
+        self,
+        config: Config,
+        class_names: Sequence[str],
+        sensor: SensorModel | None = None,
+    ) -> None:
+        self.config = config
+        self.class_names = tuple(class_names)
+        self.K = len(self.class_names)
+        if self.K == 0:
+            raise EstimatorError("a data set needs at least one class name")
+        self.sensor = sensor
+        fe = config.frontend
+        self.map = LandmarkMap(
+            self.K, fe.a0, config.landmarks.min_observations, config.landmarks.tentative_timeout
+        )
+        self.backend = Backend.from_config(config.backend)
+        self.strategy = make_strategy(config)
+        self.d2_max = gate_threshold(fe.gate_probability)
+        self.log_new = log_new_likelihood(fe.sigma_new, self.K)
+        self.confusion = None if fe.confusion is None else np.asarray(fe.confusion, dtype=float)
+        if self.confusion is not None and self.confusion.shape != (self.K, self.K):
+            raise EstimatorError(
+                f"frontend.confusion: expected {self.K}x{self.K}, got {self.confusion.shape}"
+            )
+        self._oracle = config.strategy is Strategy.ORACLE
+        self.gt_to_landmark: dict[int, int] = {}
+        self._last_frame: int | None = None
+        self._T_prev: np.ndarray | None = None
+        self._max_range_seen = 0.0
+        self._index_rebuilds = 0
+        self.frames: list[int] = []
+        self.stamps: list[float] = []
+        self.online: list[np.ndarray] = []
+        self.frontend_ms: list[float] = []
+        self.backend_ms: list[float] = []
+        self.skipped = 0
+        self.assignment: dict[tuple[int, int], int | None] = {}
+        self._by_landmark: dict[int, list[tuple[int, int]]] = {}
+        self._traj = np.zeros((0, 4, 4))
+        self._t_start: float | None = None
+        self.counts = {"ambiguous": 0, "tempered": 0, "births": 0, "discarded": 0}
+
+    # ------------------------------------------------------------------ gate
+    def _gate(self, det: DetectionInput, exclude: set[int], only: int | None = None) -> GateResult:
+        m = self.map
+        if only is not None:
+            idx = np.array([only], dtype=np.int64)
+            return joint_gate(
+                det.zw, det.Rw, det.s, m.mean, m.cov, m.a, idx, np.inf, 0.0, self.confusion
+            )
+        if m.index.rebuilds != self._index_rebuilds:
+            m.refresh_max_eig()
+            self._index_rebuilds = m.index.rebuilds
+        radius = euclidean_gate_radius(
+            self.d2_max, m.max_covariance_eig, float(np.linalg.eigvalsh(det.Rw)[-1])
+        )
+        idx = m.index.query_ball(det.zw, radius)
+        if exclude and len(idx):
+            idx = idx[~np.isin(idx, np.fromiter(exclude, dtype=np.int64))]
+        return joint_gate(
+            det.zw,
+            det.Rw,
+            det.s,
+            m.mean,
+            m.cov,
+            m.a,
+            idx,
+            self.d2_max,
+            self.config.frontend.semantic_gate,
+            self.confusion,
+        )
+
+    # ------------------------------------------------------------------ step
+    def step(self, frame: Frame) -> StepResult:
+        """Process one frame and report what changed (DESIGN.md §2-§3)."""
+        if self._t_start is None:
+            self._t_start = time.perf_counter()
+        if self._last_frame is not None and frame.index <= self._last_frame:
+            raise EstimatorError(
+                f"frame {frame.index} after frame {self._last_frame}: frames must increase"
+            )
+        t0 = time.perf_counter()
+        first = self._T_prev is None
+        T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
+        self.backend.add_pose(frame.index, T_pred, None if first else frame.odometry)
+
+        dets = self._prepare(frame, T_pred)
+        ctx = FrameContext(
+            frame=frame.index,
+            gate=self._gate,
+            counts=self.map.n,
+            means=self.map.mean,
+            covs=self.map.cov,
+            gt_to_landmark=self.gt_to_landmark,
+            log_new_likelihood=self.log_new,
+        )
+        hyps = self.strategy.associate(ctx, dets)
+        changed: set[int] = set()
+        records = [self._apply(frame.index, h, changed) for h in hyps]
+        changed.update(self.map.confirm_ready())
+        removed, rejected = self._expire(frame.index, T_pred)
+        t1 = time.perf_counter()
+
+        self.backend.update()
+        T_cur = self.backend.pose(frame.index)
+        changed.update(self._follow(T_cur).tolist())
+        frames, T_all = self.backend.trajectory()
+        n_old = len(self._traj)
+        moved = (
+            np.flatnonzero(np.max(np.abs(T_all[:n_old] - self._traj), axis=(1, 2)) > 1e-6)
+            if n_old
+            else np.zeros(0, dtype=np.int64)
+        )
+        moved = np.append(moved, np.arange(n_old, len(T_all)))
+        self._traj = T_all
+        t2 = time.perf_counter()
+
+        self._T_prev = T_cur
+        self._last_frame = frame.index
+        self.frames.append(frame.index)
+        self.stamps.append(frame.stamp)
+        self.online.append(T_cur)
+        fe_ms, be_ms = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+        self.frontend_ms.append(fe_ms)
+        self.backend_ms.append(be_ms)
+        self.skipped += frame.skipped_detections
+        changed -= set(removed)
+        return StepResult(
+            frame=frame.index,
+            stamp=frame.stamp,
+            T_world_body=T_cur,
+            associations=tuple(records),
+            landmarks_changed=tuple(self.map.state(j) for j in sorted(changed)),
+            landmarks_removed=tuple(removed),
+            changed_frames=frames[moved],
+            changed_poses=T_all[moved],
+            timings=Timings(fe_ms, be_ms),
+            skipped_detections=frame.skipped_detections,
+            backend_recoveries=self.backend.recoveries,
+            rejected=tuple(rejected),
+        )
+
+    def _prepare(self, frame: Frame, T: np.ndarray) -> list[DetectionInput]:
+        R_wb, t = T[:3, :3], T[:3, 3]
+        infl = self.config.frontend.pose_inflation * np.eye(3)
+        out = []
+        for i, d in enumerate(frame.detections):
+            if d.class_probs.shape[0] != self.K:
+                raise EstimatorError(
+                    f"frame {frame.index} detection {i}: class_probs has "
+                    f"{d.class_probs.shape[0]} entries, the data set has {self.K} classes"
+                )
+            Rw = R_wb @ d.covariance @ R_wb.T + infl
+            self._max_range_seen = max(self._max_range_seen, float(np.linalg.norm(d.position)))
+            out.append(
+                DetectionInput(
+                    index=i,
+                    z=d.position,
+                    R=d.covariance,
+                    zw=R_wb @ d.position + t,
+                    Rw=Rw,
+                    Rw_inv=np.linalg.inv(Rw),
+                    s=d.class_probs,
+                    gt_landmark=d.gt_landmark,
+                    has_gt=d.has_gt,
+                )
+            )
+        return out
+
+    def _decouple(self, h: Hypotheses, j: int) -> bool:
+        mode = self.config.backend.mode
+        if mode is BackendMode.COUPLED:
+            return False
+        if mode is BackendMode.DECOUPLED:
+            return True
+        return bool(
+            h.ambiguous
+            or h.tempered
+            or self.map.n[j] < self.config.backend.min_observations_to_couple
+        )
+
+    def _apply(self, frame: int, h: Hypotheses, changed: set[int]) -> AssociationRecord:
+        det = h.det
+        cfg = self.config
+        if h.reject:
+            self.assignment[(frame, det.index)] = None
+            return self._record(frame, h, Decision.REJECTED, None)
+        dom = h.dominant
+        floor = cfg.backend.null_weight_floor
+        if dom is None:
+            j = self.map.birth(det.zw, det.Rw, det.s, frame, det.index)
+            self.counts["births"] += 1
+            if self._oracle and det.gt_landmark is not None:
+                self.gt_to_landmark[det.gt_landmark] = j
+            self.backend.add_landmark(j, det.zw)
+            components = [(j, max(h.new_weight, floor))]
+            null_w = floor
+            decision = Decision.NEW
+        else:
+            j = dom
+            w = h.weights[:-1]
+            kept = np.flatnonzero(w >= cfg.frontend.min_component_weight)
+            if self.strategy.soft_update:
+                for k in kept:
+                    self.map.update(
+                        int(h.cand[k]), det.zw, det.Rw_inv, det.s, float(w[k]), frame, det.index
+                    )
+                    changed.add(int(h.cand[k]))
+            else:
+                self.map.update(j, det.zw, det.Rw_inv, det.s, 1.0, frame, det.index)
+                changed.add(j)
+            k_dom = int(np.flatnonzero(h.cand == j)[0])
+            components = [(j, float(w[k_dom]))]
+            if self.strategy.mixture_factor:
+                components += [(int(h.cand[k]), float(w[k])) for k in kept if k != k_dom]
+            null_w = max(h.new_weight, floor)
+            decision = Decision.EXISTING
+        changed.add(j)
+        self.backend.add_semantic_factor(
+            frame,
+            det.index,
+            det.z,
+            det.R,
+            components,
+            null_w if self.strategy.null_component else None,
+            self._decouple(h, j),
+        )
+        self.assignment[(frame, det.index)] = j
+        self._by_landmark.setdefault(j, []).append((frame, det.index))
+        if h.ambiguous:
+            self.counts["ambiguous"] += 1
+        if h.tempered:
+            self.counts["tempered"] += 1
+        return self._record(frame, h, decision, j)
+
+    def _record(
+        self, frame: int, h: Hypotheses, decision: Decision, landmark: int | None
+    ) -> AssociationRecord:
+        prior = np.exp(h.log_prior)
+        cands = [
+            Candidate(
+                landmark=int(h.cand[k]),
+                d2=float(h.d2[k]),
+                prior=float(prior[k]),
+                log_geometric=float(h.log_geo[k]),
+                log_semantic=float(h.log_sem[k]),
+                posterior=float(h.posterior[k]),
+                tempered_posterior=float(h.weights[k]),
+            )
+            for k in range(len(h.cand))
+        ]
+        cands.append(
+            Candidate(
+                landmark=None,
+                d2=float("nan"),
+                prior=float(prior[-1]),
+                log_geometric=float(h.log_lik[-1] + np.log(self.K)),
+                log_semantic=float(-np.log(self.K)),
+                posterior=float(h.posterior[-1]),
+                tempered_posterior=float(h.weights[-1]),
+            )
+        )
+        return AssociationRecord(
+            frame=frame,
+            index=h.det.index,
+            decision=decision,
+            landmark=landmark,
+            candidates=tuple(cands),
+            entropy=h.entropy,
+            ambiguous=h.ambiguous,
+            tempered=h.tempered,
+            alpha_t=h.alpha_t,
+            position_world=h.det.zw,
+            gt_landmark=h.det.gt_landmark,
+            has_gt=h.det.has_gt,
+        )
+
+    def _expire(self, frame: int, T: np.ndarray) -> tuple[list[int], list[tuple[int, int]]]:
+        """Discard tentative landmarks past their timeout (DESIGN.md §2.7)."""
+        expired = self.map.age_tentative(frame, T, self.sensor)
+        rejected: list[tuple[int, int]] = []
+        for j in expired:
+            self.backend.remove_landmark(j)
+            self.map.discard(j)
+            self.counts["discarded"] += 1
+            for key in self._by_landmark.pop(j, []):
+                self.assignment[key] = None
+                rejected.append(key)
+            if self._oracle:
+                for g, lj in list(self.gt_to_landmark.items()):
+                    if lj == j:
+                        del self.gt_to_landmark[g]
+        return expired, rejected
+
+    def _follow(self, T: np.ndarray) -> np.ndarray:
+        """Front-end means follow the back-end for the landmarks that can be gated next:
+        those within the sensor range (plus a margin) of the current pose (DESIGN.md §3)."""
+        rng = self.sensor.max_range if self.sensor is not None else 1.2 * self._max_range_seen
+        r = rng + self.config.frontend.follow_radius_margin
+        ids = self.map.index.query_ball(T[:3, 3], r)
+        if len(ids) == 0:
+            return ids
+        return self.map.set_means(ids, self.backend.landmarks(ids))
+
+    # ------------------------------------------------------------------ finish
+    def finish(self) -> RunSummary:
+        """Iterate the back-end to convergence and return the final result (DESIGN.md §3, §6)."""
+        self.backend.finalize()
+        frames, T_all = self.backend.trajectory()
+        conf = self.map.confirmed_ids()
+        final_pos = self.backend.landmarks(conf) if len(conf) else np.zeros((0, 3))
+        landmarks: list[LandmarkState] = []
+        for j, p in zip(conf, final_pos, strict=True):
+            st = self.map.state(int(j))
+            landmarks.append(
+                LandmarkState(
+                    id=st.id,
+                    mean=p,
+                    covariance=st.covariance,
+                    class_counts=st.class_counts,
+                    count=st.count,
+                    status=st.status,
+                    created_frame=st.created_frame,
+                    last_seen_frame=st.last_seen_frame,
+                )
+            )
+        status = self.map.status
+        assoc = tuple(
+            (f, i, j if (j is not None and status[j] == CONFIRMED) else None)
+            for (f, i), j in self.assignment.items()
+        )
+        runtime = time.perf_counter() - (self._t_start or time.perf_counter())
+        return RunSummary(
+            frames=np.asarray(frames),
+            stamps=np.asarray(self.stamps),
+            trajectory=T_all,
+            online_trajectory=np.asarray(self.online).reshape(-1, 4, 4),
+            landmarks=tuple(landmarks),
+            associations=assoc,
+            frontend_ms=np.asarray(self.frontend_ms),
+            backend_ms=np.asarray(self.backend_ms),
+            skipped_detections=self.skipped,
+            backend_recoveries=self.backend.recoveries,
+            runtime_s=runtime,
+            config=self.config.resolved(),
+            extra={"counts": dict(self.counts), "strategy": self.strategy.name},
+        )

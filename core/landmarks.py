@@ -1,0 +1,205 @@
+"""Semantic Gaussians: the growing landmark map, its closed-form update and the
+confirmation rule (DESIGN.md §1, §2.6, §2.7).
+
+A landmark keeps its position in information form (``Lambda``, ``eta``; mean
+``mu = Lambda^-1 eta``, covariance ``Sigma = Lambda^-1``), Dirichlet pseudo-counts ``a`` over the
+K classes and a soft observation count ``n``. Storage is columnar (numpy arrays indexed by
+landmark id) so the gate and the spatial index work on arrays, not Python objects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .gating import SpatialIndex
+from .types import LandmarkState, LandmarkStatus, SensorModel
+
+
+class LandmarkError(ValueError):
+    """An operation on a landmark id that does not exist or is not active."""
+
+
+_STATUS = (LandmarkStatus.TENTATIVE, LandmarkStatus.CONFIRMED, LandmarkStatus.DISCARDED)
+TENTATIVE, CONFIRMED, DISCARDED = 0, 1, 2
+
+
+class LandmarkMap:
+    """The landmark set (a Gaussian mixture over the world) with a spatial index."""
+
+    def __init__(
+        self, num_classes: int, a0: float, min_observations: float, tentative_timeout: int
+    ):
+        self.K = int(num_classes)
+        self.a0 = float(a0)
+        self.min_observations = float(min_observations)
+        self.tentative_timeout = int(tentative_timeout)
+        self.size = 0
+        cap = 64
+        self.Lambda = np.zeros((cap, 3, 3))
+        self.eta = np.zeros((cap, 3))
+        self.mean = np.zeros((cap, 3))
+        self.cov = np.zeros((cap, 3, 3))
+        self.a = np.zeros((cap, self.K))
+        self.n = np.zeros(cap)
+        self.status = np.zeros(cap, dtype=np.int8)
+        self.created = np.zeros(cap, dtype=np.int64)
+        self.last_seen = np.zeros(cap, dtype=np.int64)
+        self.visible_frames = np.zeros(cap, dtype=np.int64)
+        self.detections: list[list[tuple[int, int, float]]] = []
+        self.index = SpatialIndex()
+        self._max_eig = 0.0
+        self._tentative: set[int] = set()
+
+    # ------------------------------------------------------------------ storage
+    def _grow(self) -> None:
+        cap = self.n.shape[0]
+        if self.size < cap:
+            return
+        new = 2 * cap
+        for name in (
+            "Lambda",
+            "eta",
+            "mean",
+            "cov",
+            "a",
+            "n",
+            "status",
+            "created",
+            "last_seen",
+            "visible_frames",
+        ):
+            old = getattr(self, name)
+            arr = np.zeros((new, *old.shape[1:]), dtype=old.dtype)
+            arr[:cap] = old
+            setattr(self, name, arr)
+
+    @property
+    def pi(self) -> np.ndarray:
+        """Class beliefs ``pi_j = a_j / sum(a_j)`` of all allocated ids (N, K)."""
+        a = self.a[: self.size]
+        return a / np.maximum(a.sum(axis=1, keepdims=True), 1e-300)
+
+    def active_ids(self) -> np.ndarray:
+        return np.flatnonzero(self.status[: self.size] != DISCARDED)
+
+    def confirmed_ids(self) -> np.ndarray:
+        return np.flatnonzero(self.status[: self.size] == CONFIRMED)
+
+    def is_active(self, j: int) -> bool:
+        return 0 <= j < self.size and self.status[j] != DISCARDED
+
+    @property
+    def max_covariance_eig(self) -> float:
+        """An upper bound of lambda_max(Sigma_j) over active landmarks (for the gate radius)."""
+        return self._max_eig
+
+    def refresh_max_eig(self) -> None:
+        ids = self.active_ids()
+        self._max_eig = float(np.linalg.eigvalsh(self.cov[ids]).max()) if len(ids) else 0.0
+
+    # ------------------------------------------------------------------ updates
+    def birth(self, zw: np.ndarray, Rw: np.ndarray, s: np.ndarray, frame: int, index: int) -> int:
+        """A new landmark at ``zw`` with covariance ``Rw`` and ``a = a0 + s`` (DESIGN.md §2.6)."""
+        self._grow()
+        j = self.size
+        self.size += 1
+        info = np.linalg.inv(Rw)
+        self.Lambda[j] = info
+        self.eta[j] = info @ zw
+        self.mean[j] = zw
+        self.cov[j] = Rw
+        self.a[j] = self.a0 + s
+        self.n[j] = 1.0
+        self.status[j] = CONFIRMED if self.min_observations <= 1.0 else TENTATIVE
+        self.created[j] = frame
+        self.last_seen[j] = frame
+        self.visible_frames[j] = 0
+        self.detections.append([(frame, index, 1.0)])
+        if self.status[j] == TENTATIVE:
+            self._tentative.add(j)
+        self._max_eig = max(self._max_eig, float(np.linalg.eigvalsh(Rw)[-1]))
+        self.index.set(j, zw)
+        return j
+
+    def update(
+        self,
+        j: int,
+        zw: np.ndarray,
+        Rw_inv: np.ndarray,
+        s: np.ndarray,
+        w: float,
+        frame: int,
+        index: int,
+    ) -> None:
+        """Weighted closed-form update (DESIGN.md §2.6): ``Lambda += w Rw^-1``,
+        ``eta += w Rw^-1 zw``, ``a += w s``, ``n += w``."""
+        if not self.is_active(j):
+            raise LandmarkError(f"landmark {j} is not active")
+        self.Lambda[j] += w * Rw_inv
+        self.eta[j] += w * (Rw_inv @ zw)
+        self.a[j] += w * s
+        self.n[j] += w
+        self.cov[j] = np.linalg.inv(self.Lambda[j])
+        self.mean[j] = self.cov[j] @ self.eta[j]
+        self.last_seen[j] = frame
+        self.detections[j].append((frame, index, float(w)))
+        self.index.set(j, self.mean[j])
+
+    def confirm_ready(self) -> list[int]:
+        """Tentative landmarks whose soft count reached ``min_observations``: confirm them."""
+        done = [j for j in self._tentative if self.n[j] >= self.min_observations - 1e-9]
+        for j in done:
+            self.status[j] = CONFIRMED
+            self._tentative.discard(j)
+        return done
+
+    def age_tentative(
+        self, frame: int, T_world_body: np.ndarray, sensor: SensorModel | None
+    ) -> list[int]:
+        """Count the frames in which each tentative landmark is predicted visible (every frame
+        when the sensor is unknown) and return those past ``tentative_timeout`` that have not
+        reached ``min_observations`` (DESIGN.md §2.7). The caller discards them."""
+        if not self._tentative:
+            return []
+        ids = np.fromiter(self._tentative, dtype=np.int64, count=len(self._tentative))
+        ids = ids[self.created[ids] < frame]
+        if len(ids) == 0:
+            return []
+        if sensor is None:
+            self.visible_frames[ids] += 1
+        else:
+            R, t = T_world_body[:3, :3], T_world_body[:3, 3]
+            p_body = (self.mean[ids] - t) @ R
+            self.visible_frames[ids] += sensor.visible(p_body).astype(np.int64)
+        expired = ids[self.visible_frames[ids] > self.tentative_timeout]
+        return [int(j) for j in expired if self.n[j] < self.min_observations - 1e-9]
+
+    def discard(self, j: int) -> None:
+        """Remove landmark ``j`` from the map (its id is never reused)."""
+        self.status[j] = DISCARDED
+        self._tentative.discard(j)
+        self.index.remove(j)
+
+    def set_means(self, ids: np.ndarray, means: np.ndarray) -> np.ndarray:
+        """Let landmark means follow the back-end (DESIGN.md §3): ``mu_j`` is replaced, the
+        information matrix kept, ``eta = Lambda mu``. Returns the ids that moved (> 1 mm)."""
+        if len(ids) == 0:
+            return ids
+        moved = np.sum((self.mean[ids] - means) ** 2, axis=1) > 1e-6
+        ids, means = ids[moved], means[moved]
+        self.mean[ids] = means
+        self.eta[ids] = np.einsum("nij,nj->ni", self.Lambda[ids], means)
+        self.index.set_many(ids, means)
+        return ids
+
+    def state(self, j: int) -> LandmarkState:
+        return LandmarkState(
+            id=int(j),
+            mean=self.mean[j].copy(),
+            covariance=self.cov[j].copy(),
+            class_counts=self.a[j].copy(),
+            count=float(self.n[j]),
+            status=_STATUS[int(self.status[j])],
+            created_frame=int(self.created[j]),
+            last_seen_frame=int(self.last_seen[j]),
+        )

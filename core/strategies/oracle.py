@@ -1,0 +1,58 @@
+"""Ground-truth association, the accuracy limit (DESIGN.md §4 ``oracle``)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .base import DetectionInput, FrameContext, Hypotheses, one_hot, score_each
+
+
+class OracleError(ValueError):
+    """The data has no ground-truth landmark ids, so the oracle cannot run."""
+
+
+@dataclass
+class OracleStrategy:
+    """Each detection goes to the landmark made for its ground-truth id (born at the first
+    sighting); false positives are rejected. The geometric and semantic terms of the chosen
+    landmark are still computed (without the gate) so its record is comparable."""
+
+    name: str = "oracle"
+    soft_update: bool = False
+    mixture_factor: bool = False
+    null_component: bool = False
+
+    def score(self, ctx: FrameContext, det: DetectionInput, exclude: set[int]) -> Hypotheses:
+        if not det.has_gt:
+            raise OracleError(
+                f"frame {ctx.frame} detection {det.index}: no ground-truth id "
+                "(gt_landmark); the oracle strategy needs annotated data"
+            )
+        j = ctx.gt_to_landmark.get(det.gt_landmark) if det.gt_landmark is not None else None
+        if j is not None and j in exclude:
+            j = None
+        g = ctx.gate(det, exclude, only=j)
+        cand = g.indices
+        log_sem = np.log(np.maximum(g.semantic, 1e-300))
+        log_lik = np.append(g.log_geometric + log_sem, ctx.log_new_likelihood)
+        C = len(cand)
+        w = one_hot(C + 1, 0)  # the ground-truth landmark when it exists, else "new"
+        prior = np.full(C + 1, -np.log(C + 1))
+        return Hypotheses(
+            det=det,
+            cand=cand,
+            d2=g.d2,
+            log_geo=g.log_geometric,
+            log_sem=log_sem,
+            log_prior=prior,
+            log_lik=log_lik,
+            posterior=w,
+            weights=w,
+            reject=det.gt_landmark is None,
+        )
+
+    def associate(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
+        return score_each(self, ctx, dets)

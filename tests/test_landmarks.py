@@ -1,0 +1,60 @@
+"""Semantic Gaussians: closed-form update equals batch fusion; confirmation (DESIGN §2.6-2.7)."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bpda_slam.core.landmarks import CONFIRMED, DISCARDED, TENTATIVE, LandmarkMap
+from bpda_slam.core.types import SensorModel
+
+
+def _spd(rng: np.random.Generator) -> np.ndarray:
+    A = rng.normal(size=(3, 3)) * 0.3
+    return A @ A.T + 0.01 * np.eye(3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 12))
+def test_information_update_equals_batch_fusion(seed: int, n: int) -> None:
+    rng = np.random.default_rng(seed)
+    K = 3
+    m = LandmarkMap(K, a0=0.5, min_observations=3, tentative_timeout=10)
+    zs = rng.normal(size=(n + 1, 3))
+    Rs = [_spd(rng) for _ in range(n + 1)]
+    ss = rng.dirichlet(np.ones(K), size=n + 1)
+    ws = np.append(1.0, rng.uniform(0.05, 1.0, n))
+    j = m.birth(zs[0], Rs[0], ss[0], 0, 0)
+    for i in range(1, n + 1):
+        m.update(j, zs[i], np.linalg.inv(Rs[i]), ss[i], float(ws[i]), i, 0)
+    info = sum(w * np.linalg.inv(R) for w, R in zip(ws, Rs, strict=True))
+    mean = np.linalg.solve(
+        info, sum(w * np.linalg.inv(R) @ z for w, R, z in zip(ws, Rs, zs, strict=True))
+    )
+    np.testing.assert_allclose(m.mean[j], mean, atol=1e-9)
+    np.testing.assert_allclose(m.cov[j], np.linalg.inv(info), atol=1e-9)
+    np.testing.assert_allclose(m.a[j], 0.5 + (ws[:, None] * ss).sum(0))
+    assert np.isclose(m.n[j], ws.sum())
+
+
+def test_confirmation_and_timeout_with_visibility() -> None:
+    m = LandmarkMap(2, a0=0.5, min_observations=3, tentative_timeout=2)
+    s = np.array([1.0, 0.0])
+    R = 0.01 * np.eye(3)
+    seen = m.birth(np.array([2.0, 0, 0]), R, s, 0, 0)
+    behind = m.birth(np.array([-2.0, 0, 0]), R, s, 0, 1)
+    assert m.status[seen] == TENTATIVE
+    sensor = SensorModel(max_range=5.0, horizontal_fov_deg=90.0)
+    T = np.eye(4)
+    expired = []
+    for f in range(1, 5):
+        expired += m.age_tentative(f, T, sensor)
+    assert expired and set(expired) == {seen}  # the one behind the robot is never visible
+    for e in set(expired):
+        m.discard(e)
+    assert m.status[seen] == DISCARDED and m.status[behind] == TENTATIVE
+    assert len(m.index.query_ball(np.array([2.0, 0, 0]), 0.5)) == 0
+    m.update(behind, np.array([-2.0, 0, 0]), np.linalg.inv(R), s, 1.0, 5, 0)
+    m.update(behind, np.array([-2.0, 0, 0]), np.linalg.inv(R), s, 1.0, 6, 0)
+    assert m.confirm_ready() == [behind] and m.status[behind] == CONFIRMED
