@@ -30,18 +30,20 @@ def _as_array(value: object, shape: tuple[int, ...], name: str) -> np.ndarray:
     return arr
 
 
-def is_spd(matrix: np.ndarray, tol: float = 1e-12) -> bool:
-    """True when ``matrix`` is symmetric (to 1e-9 relative) and positive definite."""
-    if not np.all(np.isfinite(matrix)):
+def is_spd(matrix: np.ndarray, tol: float = 1e-9) -> bool:
+    """True when a square ``matrix`` is finite, symmetric (to ``tol`` relative to its largest
+    entry) and positive definite (its Cholesky factorisation exists)."""
+    m = np.asarray(matrix, dtype=float)
+    if m.ndim != 2 or m.shape[0] != m.shape[1] or not np.isfinite(m).all():
         return False
-    scale = max(1.0, float(np.max(np.abs(matrix))))
-    if not np.allclose(matrix, matrix.T, atol=1e-9 * scale, rtol=0.0):
+    scale = max(1.0, float(np.abs(m).max()))
+    if float(np.abs(m - m.T).max()) > tol * scale:
         return False
     try:
-        np.linalg.cholesky(matrix)
+        np.linalg.cholesky(m)
     except np.linalg.LinAlgError:
         return False
-    return float(np.min(np.linalg.eigvalsh(matrix))) > tol * scale
+    return True
 
 
 class Decision(enum.Enum):
