@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
 
 def crp_log_prior(counts: np.ndarray, alpha: float) -> np.ndarray:
@@ -43,7 +42,8 @@ def log_new_likelihood(sigma_new: float, num_classes: int) -> float:
 def posterior(log_prior: np.ndarray, log_lik: np.ndarray, power: float = 1.0) -> np.ndarray:
     """``w ∝ prior * lik**power`` normalised in log space (DESIGN.md §2.4, §2.5)."""
     lw = log_prior + power * log_lik
-    return np.exp(lw - logsumexp(lw))
+    w = np.exp(lw - lw.max())
+    return w / w.sum()
 
 
 def normalised_entropy(w: np.ndarray) -> float:
@@ -51,7 +51,7 @@ def normalised_entropy(w: np.ndarray) -> float:
     if len(w) < 2:
         return 0.0
     p = w[w > 0]
-    return float(-np.sum(p * np.log(p)) / np.log(len(w)))
+    return float(-(p @ np.log(p)) / np.log(len(w)))
 
 
 def top_ratio(w: np.ndarray) -> float:

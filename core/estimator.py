@@ -18,7 +18,7 @@ import numpy as np
 from .backend import Backend
 from .config import Config, Strategy
 from .crp import log_new_likelihood
-from .gating import GateResult, euclidean_gate_radius, gate_threshold, joint_gate
+from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
 from .landmarks import CONFIRMED, LandmarkMap
 from .strategies import DetectionInput, FrameContext, Hypotheses, make_strategy
 from .types import (
@@ -83,33 +83,49 @@ class Estimator:
         self._by_landmark: dict[int, list[tuple[int, int]]] = {}
         self._traj = np.zeros((0, 4, 4))
         self._t_start: float | None = None
+        self._frame_gates: list[GateResult] = []
         self.counts = {"ambiguous": 0, "tempered": 0, "births": 0, "discarded": 0}
 
     # ------------------------------------------------------------------ gate
     def _gate(self, det: DetectionInput, exclude: set[int], only: int | None = None) -> GateResult:
+        """The gated candidates of ``det`` (computed for the whole frame in
+        :meth:`_gate_frame`), without the landmarks in ``exclude``; with ``only``, that
+        landmark's terms without the thresholds (the oracle)."""
         m = self.map
         if only is not None:
             idx = np.array([only], dtype=np.int64)
             return joint_gate(
                 det.zw, det.Rw, det.s, m.mean, m.cov, m.a, idx, np.inf, 0.0, self.confusion
             )
+        g = self._frame_gates[det.index]
+        if exclude and len(g.indices):
+            keep = ~np.isin(g.indices, np.fromiter(exclude, dtype=np.int64))
+            g = GateResult(g.indices[keep], g.d2[keep], g.log_geometric[keep], g.semantic[keep])
+        return g
+
+    def _gate_frame(self, dets: list[DetectionInput]) -> list[GateResult]:
+        """Joint gate (DESIGN.md §2.1) of every detection of the frame in one vectorised pass:
+        a ball query on the spatial index, then the exact Mahalanobis and semantic tests."""
+        m = self.map
+        if not dets:
+            return []
         if m.index.rebuilds != self._index_rebuilds:
             m.refresh_max_eig()
             self._index_rebuilds = m.index.rebuilds
-        radius = euclidean_gate_radius(
-            self.d2_max, m.max_covariance_eig, float(np.linalg.eigvalsh(det.Rw)[-1])
-        )
-        idx = m.index.query_ball(det.zw, radius)
-        if exclude and len(idx):
-            idx = idx[~np.isin(idx, np.fromiter(exclude, dtype=np.int64))]
-        return joint_gate(
-            det.zw,
-            det.Rw,
-            det.s,
+        zw = np.array([d.zw for d in dets])
+        Rw = np.array([d.Rw for d in dets])
+        s = np.array([d.s for d in dets])
+        lam = np.linalg.eigvalsh(Rw)[:, -1]
+        radii = np.sqrt(self.d2_max * (m.max_covariance_eig + lam))
+        cands = m.index.query_ball_many(zw, radii)
+        return joint_gate_batch(
+            zw,
+            Rw,
+            s,
+            cands,
             m.mean,
             m.cov,
             m.a,
-            idx,
             self.d2_max,
             self.config.frontend.semantic_gate,
             self.confusion,
@@ -130,6 +146,7 @@ class Estimator:
         self.backend.add_pose(frame.index, T_pred, None if first else frame.odometry)
 
         dets = self._prepare(frame, T_pred)
+        self._frame_gates = self._gate_frame(dets)
         ctx = FrameContext(
             frame=frame.index,
             gate=self._gate,
@@ -186,31 +203,37 @@ class Estimator:
         )
 
     def _prepare(self, frame: Frame, T: np.ndarray) -> list[DetectionInput]:
+        """Detections in the world frame: ``zw = T z``, ``Rw = R_wb R R_wb^T + pose_inflation``
+        (DESIGN.md §2)."""
+        if not frame.detections:
+            return []
         R_wb, t = T[:3, :3], T[:3, 3]
-        infl = self.config.frontend.pose_inflation * np.eye(3)
-        out = []
         for i, d in enumerate(frame.detections):
             if d.class_probs.shape[0] != self.K:
                 raise EstimatorError(
                     f"frame {frame.index} detection {i}: class_probs has "
                     f"{d.class_probs.shape[0]} entries, the data set has {self.K} classes"
                 )
-            Rw = R_wb @ d.covariance @ R_wb.T + infl
-            self._max_range_seen = max(self._max_range_seen, float(np.linalg.norm(d.position)))
-            out.append(
-                DetectionInput(
-                    index=i,
-                    z=d.position,
-                    R=d.covariance,
-                    zw=R_wb @ d.position + t,
-                    Rw=Rw,
-                    Rw_inv=np.linalg.inv(Rw),
-                    s=d.class_probs,
-                    gt_landmark=d.gt_landmark,
-                    has_gt=d.has_gt,
-                )
+        z = np.array([d.position for d in frame.detections])
+        R = np.array([d.covariance for d in frame.detections])
+        zw = z @ R_wb.T + t
+        Rw = R_wb @ R @ R_wb.T + self.config.frontend.pose_inflation * np.eye(3)
+        Rw_inv = np.linalg.inv(Rw)
+        self._max_range_seen = max(self._max_range_seen, float(np.linalg.norm(z, axis=1).max()))
+        return [
+            DetectionInput(
+                index=i,
+                z=z[i],
+                R=R[i],
+                zw=zw[i],
+                Rw=Rw[i],
+                Rw_inv=Rw_inv[i],
+                s=d.class_probs,
+                gt_landmark=d.gt_landmark,
+                has_gt=d.has_gt,
             )
-        return out
+            for i, d in enumerate(frame.detections)
+        ]
 
     def _decouple(self, h: Hypotheses, j: int) -> bool:
         mode = self.config.backend.mode

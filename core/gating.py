@@ -123,6 +123,33 @@ class SpatialIndex:
         d2 = np.sum((self._points[ids] - center) ** 2, axis=1)
         return ids[d2 <= radius * radius]
 
+    def query_ball_many(self, centers: np.ndarray, radii: np.ndarray) -> list[np.ndarray]:
+        """For each center ``(D, 3)`` the ids of active points that may lie within its radius
+        ``(D,)``: a superset (points at most ``slack`` farther may be included), sorted."""
+        D = len(centers)
+        if D == 0:
+            return []
+        parts: list[list[np.ndarray]] = [[] for _ in range(D)]
+        if self._tree is not None:
+            hits = self._tree.query_ball_point(centers, np.asarray(radii) + self.slack)
+            for d, h in enumerate(hits):
+                if h:
+                    ids = self._tree_ids[np.asarray(h, dtype=np.int64)]
+                    parts[d].append(ids[self._active[ids]])
+        if self._pending:
+            pend = np.fromiter(self._pending, dtype=np.int64, count=len(self._pending))
+            d2 = np.sum((self._points[pend][None, :, :] - centers[:, None, :]) ** 2, axis=2)
+            near = d2 <= (np.asarray(radii)[:, None] ** 2)
+            for d in np.flatnonzero(near.any(axis=1)):
+                parts[d].append(pend[near[d]])
+        out = []
+        for p in parts:
+            if not p:
+                out.append(np.zeros(0, dtype=np.int64))
+            else:
+                out.append(np.unique(np.concatenate(p)) if len(p) > 1 else np.sort(p[0]))
+        return out
+
 
 @dataclass(frozen=True)
 class GateResult:
@@ -186,6 +213,54 @@ def joint_gate(
     sem = semantic_compatibility(s, a / a.sum(axis=1, keepdims=True), confusion)
     keep = (d2 <= d2_max) & (sem >= semantic_gate)
     return GateResult(indices[keep], d2[keep], log_geo[keep], sem[keep])
+
+
+def joint_gate_batch(
+    zw: np.ndarray,
+    Rw: np.ndarray,
+    s: np.ndarray,
+    candidates: list[np.ndarray],
+    means: np.ndarray,
+    covs: np.ndarray,
+    class_counts: np.ndarray,
+    d2_max: float,
+    semantic_gate: float,
+    confusion: np.ndarray | None = None,
+) -> list[GateResult]:
+    """:func:`joint_gate` for all ``D`` detections of a frame at once: ``zw`` (D, 3), ``Rw``
+    (D, 3, 3), ``s`` (D, K), ``candidates`` a list of D arrays of landmark indices. One
+    vectorised pass over every (detection, candidate) pair."""
+    D = len(candidates)
+    counts = np.array([len(c) for c in candidates], dtype=np.int64)
+    empty = GateResult(np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), np.zeros(0))
+    if counts.sum() == 0:
+        return [empty] * D
+    det = np.repeat(np.arange(D), counts)
+    lm = np.concatenate(candidates)
+    S = covs[lm] + Rw[det]
+    r = zw[det] - means[lm]
+    L = np.linalg.cholesky(S)
+    y = np.linalg.solve(L, r[..., None])[..., 0]
+    d2 = np.einsum("ij,ij->i", y, y)
+    logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+    log_geo = -0.5 * (d2 + logdet + 3.0 * np.log(2.0 * np.pi))
+    a = class_counts[lm]
+    pi = a / a.sum(axis=1, keepdims=True)
+    if confusion is None:
+        sem = np.einsum("ij,ij->i", pi, s[det])
+    else:
+        sem = np.einsum("ij,ij->i", pi, confusion[:, np.argmax(s, axis=1)].T[det])
+    keep = (d2 <= d2_max) & (sem >= semantic_gate)
+    out = []
+    start = 0
+    for c in counts:
+        sl = slice(start, start + c)
+        k = keep[sl]
+        out.append(
+            GateResult(lm[sl][k], d2[sl][k], log_geo[sl][k], sem[sl][k]) if k.any() else empty
+        )
+        start += c
+    return out
 
 
 def euclidean_gate_radius(d2_max: float, max_eig_sigma: float, max_eig_rw: float) -> float:

@@ -98,3 +98,41 @@ def test_semantic_compatibility_with_confusion() -> None:
     np.testing.assert_allclose(semantic_compatibility(s, pi), pi @ s)
     C = np.array([[0.7, 0.3], [0.1, 0.9]])  # C[true, predicted]
     np.testing.assert_allclose(semantic_compatibility(s, pi, C), pi @ C[:, 1])
+
+
+def test_batch_gate_equals_per_detection_gate() -> None:
+    from bpda_slam.core.gating import joint_gate_batch
+
+    rng = np.random.default_rng(11)
+    N, K, D = 300, 5, 12
+    means = rng.uniform(-4, 4, (N, 3))
+    covs = _random_spd(rng, N, 0.3)
+    a = rng.uniform(0.1, 5.0, (N, K))
+    zw = rng.uniform(-4, 4, (D, 3))
+    Rw = _random_spd(rng, D, 0.2)
+    s = rng.dirichlet(np.ones(K), size=D)
+    cands = [rng.choice(N, size=rng.integers(0, 40), replace=False) for _ in range(D)]
+    C = rng.dirichlet(np.ones(K), size=K)
+    for conf in (None, C):
+        batch = joint_gate_batch(zw, Rw, s, cands, means, covs, a, 11.3, 0.1, conf)
+        for d in range(D):
+            one = joint_gate(zw[d], Rw[d], s[d], means, covs, a, cands[d], 11.3, 0.1, conf)
+            assert batch[d].indices.tolist() == one.indices.tolist()
+            np.testing.assert_allclose(batch[d].d2, one.d2)
+            np.testing.assert_allclose(batch[d].log_geometric, one.log_geometric)
+            np.testing.assert_allclose(batch[d].semantic, one.semantic)
+
+
+def test_query_ball_many_is_a_superset_within_slack() -> None:
+    rng = np.random.default_rng(2)
+    idx = SpatialIndex(slack=0.2, min_rebuild=8)
+    pts = rng.uniform(-10, 10, (500, 3))
+    for j, p in enumerate(pts):
+        idx.set(j, p)
+    centers = rng.uniform(-10, 10, (20, 3))
+    radii = rng.uniform(0.5, 3.0, 20)
+    got = idx.query_ball_many(centers, radii)
+    for c, r, g in zip(centers, radii, got, strict=True):
+        d = np.linalg.norm(pts - c, axis=1)
+        assert set(np.flatnonzero(d <= r)) <= set(g.tolist())
+        assert np.all(d[g] <= r + 0.2 + 1e-9)
