@@ -97,7 +97,7 @@ class Estimator:
             return joint_gate(
                 det.zw, det.Rw, det.s, m.mean, m.cov, m.a, idx, np.inf, 0.0, self.confusion
             )
-        g = self._frame_gates[det.index]
+        g = self._frame_gates[det.slot]
         if exclude and len(g.indices):
             keep = ~np.isin(g.indices, np.fromiter(exclude, dtype=np.int64))
             g = GateResult(g.indices[keep], g.d2[keep], g.log_geometric[keep], g.semantic[keep])
@@ -222,7 +222,8 @@ class Estimator:
         self._max_range_seen = max(self._max_range_seen, float(np.linalg.norm(z, axis=1).max()))
         return [
             DetectionInput(
-                index=i,
+                index=i if d.source_index is None else d.source_index,
+                slot=i,
                 z=z[i],
                 R=R[i],
                 zw=zw[i],

@@ -124,7 +124,10 @@ class Detection:
 
     ``position`` (3,) metres in the body frame, ``covariance`` (3, 3), ``class_probs`` (K,)
     summing to 1. ``gt_landmark`` is the ground-truth id in synthetic or annotated data
-    (``None`` for a false positive or when unknown: see ``has_gt``).
+    (``None`` for a false positive or when unknown: see ``has_gt``). ``source_index`` is the
+    detection's position in its frame's list in the source file when a reader skipped
+    malformed detections before it (the export's ``associations[*].index``, DESIGN.md §6);
+    ``None`` means its position in ``Frame.detections``.
     """
 
     position: np.ndarray
@@ -133,6 +136,7 @@ class Detection:
     score: float | None = None
     gt_landmark: int | None = None
     has_gt: bool = False
+    source_index: int | None = None
 
     def __post_init__(self) -> None:
         pos = _as_array(self.position, (3,), "position")

@@ -20,9 +20,11 @@ from ..gating import GateResult
 class DetectionInput:
     """One detection prepared for association: world position ``zw`` (3,), world covariance
     ``Rw`` (3, 3) (with pose inflation), its inverse, class probabilities ``s`` (K,), and the
-    ground-truth id when the data has one."""
+    ground-truth id when the data has one. ``index`` is the detection's index in its
+    source list (the export's and the records' index); ``slot`` its position in the frame."""
 
     index: int
+    slot: int
     z: np.ndarray
     R: np.ndarray
     zw: np.ndarray
