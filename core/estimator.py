@@ -10,6 +10,7 @@ No I/O happens here.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 
@@ -156,6 +157,10 @@ class Estimator:
             gt_to_landmark=self.gt_to_landmark,
             log_new_likelihood=self.log_new,
         )
+        if getattr(self.strategy, "needs_pose_covariance", False) and not first:
+            ctx = dataclasses.replace(
+                ctx, T_world_body=T_pred, pose_covariance=self._predicted_covariance(frame)
+            )
         hyps = self.strategy.associate(ctx, dets)
         changed: set[int] = set()
         records = [self._apply(frame.index, h, changed) for h in hyps]
@@ -201,6 +206,18 @@ class Estimator:
             backend_recoveries=self.backend.recoveries,
             rejected=tuple(rejected),
         )
+
+    def _predicted_covariance(self, frame: Frame) -> np.ndarray | None:
+        """Marginal covariance of the previous pose from iSAM2, propagated through the
+        odometry: ``Ad(T_delta^-1) P Ad^T + Q`` (tangent order rx..tz)."""
+        import gtsam
+
+        try:
+            P = self.backend.isam.marginalCovariance(gtsam.symbol("x", self._last_frame))
+        except RuntimeError:
+            return None
+        Ad = gtsam.Pose3(frame.odometry.T_prev_curr).inverse().AdjointMap()
+        return Ad @ P @ Ad.T + frame.odometry.covariance
 
     def _prepare(self, frame: Frame, T: np.ndarray) -> list[DetectionInput]:
         """Detections in the world frame: ``zw = T z``, ``Rw = R_wb R R_wb^T + pose_inflation``

@@ -96,6 +96,10 @@ class FrameContext:
     covs: np.ndarray
     gt_to_landmark: dict[int, int]
     log_new_likelihood: float
+    T_world_body: np.ndarray | None = None
+    pose_covariance: np.ndarray | None = None
+    """6x6 covariance of the predicted pose (tangent order rx..tz, body frame); only computed
+    for strategies that ask for it (``needs_pose_covariance``)."""
 
 
 class AssociationStrategy(Protocol):
