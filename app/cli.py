@@ -132,6 +132,12 @@ def run_cmd(
         typer.Option("--metrics-json", help="write metrics JSON to FILE or - for stdout"),
     ] = None,
     seed: Annotated[int | None, typer.Option(help="seed of simulated worlds")] = None,
+    ros2: Annotated[bool, typer.Option("--ros2", help="read DATASET as a ROS 2 bag")] = False,
+    odom_topic: Annotated[str | None, typer.Option(help="ROS 2: nav_msgs/Odometry topic")] = None,
+    detections_topic: Annotated[
+        str | None, typer.Option(help="ROS 2: vision_msgs/Detection3DArray topic")
+    ] = None,
+    classes: Annotated[str | None, typer.Option(help="ROS 2: class names, comma-separated")] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar or table")] = False,
 ) -> None:
     """Run an association strategy over a data set and print its metrics."""
@@ -147,7 +153,11 @@ def run_cmd(
             overrides=set_ or [],
             seed=seed,
         )
-        ds = open_dataset(dataset, seed=seed)
+        ros2_opts = None
+        if ros2 or odom_topic or detections_topic or classes:
+            ros2_opts = {"odom_topic": odom_topic, "detections_topic": detections_topic,
+                         "classes": classes}
+        ds = open_dataset(dataset, seed=seed, ros2=ros2_opts)
     except (ConfigError, RunError, DatasetError, ValueError) as exc:
         _fail(str(exc))
     sinks = [] if quiet else [ProgressSink(f"{cfg.strategy.value} on {ds.name}")]

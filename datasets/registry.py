@@ -52,12 +52,21 @@ def parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
     return family, name, params
 
 
-def open_dataset(spec: str, seed: int | None = None) -> InMemoryDataset:
-    """Open a data set by registered name or scenario-file path.
+def open_dataset(
+    spec: str, seed: int | None = None, ros2: dict | None = None
+) -> InMemoryDataset:
+    """Open a data set by registered name, scenario-file path or ROS 2 bag.
 
-    ``seed`` (when given) overrides a ``seed`` parameter of simulated worlds.
+    ``seed`` (when given) overrides a ``seed`` parameter of simulated worlds. A path is read
+    as a ROS 2 bag when ``ros2`` is given (keyword arguments of
+    :func:`bpda_slam.datasets.ros2.read_ros2_bag`) or when the file says it is one (rosbag2
+    directory or ``ros2`` MCAP profile); otherwise as a scenario file (DESIGN.md §6).
     """
     if spec.endswith(".mcap") or os.path.isdir(spec) or os.path.exists(spec):
+        from .ros2 import is_ros2_bag, read_ros2_bag
+
+        if ros2 is not None or is_ros2_bag(spec):
+            return read_ros2_bag(spec, **(ros2 or {}))
         from .scenario import read_scenario
 
         return read_scenario(spec)
