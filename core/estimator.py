@@ -164,6 +164,7 @@ class Estimator:
         hyps = self.strategy.associate(ctx, dets)
         changed: set[int] = set()
         records = [self._apply(frame.index, h, changed) for h in hyps]
+        self.map.flush()
         changed.update(self.map.confirm_ready())
         removed, rejected = self._expire(frame.index, T_pred)
         t1 = time.perf_counter()

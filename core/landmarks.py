@@ -49,6 +49,7 @@ class LandmarkMap:
         self.index = SpatialIndex()
         self._max_eig = 0.0
         self._tentative: set[int] = set()
+        self._dirty: set[int] = set()
 
     # ------------------------------------------------------------------ storage
     def _grow(self) -> None:
@@ -132,18 +133,30 @@ class LandmarkMap:
         index: int,
     ) -> None:
         """Weighted closed-form update (DESIGN.md §2.6): ``Lambda += w Rw^-1``,
-        ``eta += w Rw^-1 zw``, ``a += w s``, ``n += w``."""
+        ``eta += w Rw^-1 zw``, ``a += w s``, ``n += w``. Mean and covariance are refreshed by
+        :meth:`flush`."""
         if not self.is_active(j):
             raise LandmarkError(f"landmark {j} is not active")
         self.Lambda[j] += w * Rw_inv
         self.eta[j] += w * (Rw_inv @ zw)
         self.a[j] += w * s
         self.n[j] += w
-        self.cov[j] = np.linalg.inv(self.Lambda[j])
-        self.mean[j] = self.cov[j] @ self.eta[j]
         self.last_seen[j] = frame
         self.detections[j].append((frame, index, float(w)))
-        self.index.set(j, self.mean[j])
+        self._dirty.add(j)
+
+    def flush(self) -> None:
+        """Recompute ``Sigma = Lambda^-1`` and ``mu = Sigma eta`` of every landmark updated
+        since the last flush, in one batched inversion, and move them in the spatial index.
+        The estimator flushes once per frame, after all of the frame's updates."""
+        if not self._dirty:
+            return
+        ids = np.fromiter(self._dirty, dtype=np.int64, count=len(self._dirty))
+        self._dirty.clear()
+        cov = np.linalg.inv(self.Lambda[ids])
+        self.cov[ids] = cov
+        self.mean[ids] = np.einsum("nij,nj->ni", cov, self.eta[ids])
+        self.index.set_many(ids, self.mean[ids])
 
     def confirm_ready(self) -> list[int]:
         """Tentative landmarks whose soft count reached ``min_observations``: confirm them."""
@@ -193,6 +206,7 @@ class LandmarkMap:
         return ids
 
     def state(self, j: int) -> LandmarkState:
+        """A snapshot of landmark ``j`` (call :meth:`flush` first after updates)."""
         return LandmarkState(
             id=int(j),
             mean=self.mean[j].copy(),

@@ -28,6 +28,9 @@ def test_information_update_equals_batch_fusion(seed: int, n: int) -> None:
     j = m.birth(zs[0], Rs[0], ss[0], 0, 0)
     for i in range(1, n + 1):
         m.update(j, zs[i], np.linalg.inv(Rs[i]), ss[i], float(ws[i]), i, 0)
+        if i % 3 == 0:
+            m.flush()
+    m.flush()
     info = sum(w * np.linalg.inv(R) for w, R in zip(ws, Rs, strict=True))
     mean = np.linalg.solve(
         info, sum(w * np.linalg.inv(R) @ z for w, R, z in zip(ws, Rs, zs, strict=True))
