@@ -155,8 +155,11 @@ def run_cmd(
         )
         ros2_opts = None
         if ros2 or odom_topic or detections_topic or classes:
-            ros2_opts = {"odom_topic": odom_topic, "detections_topic": detections_topic,
-                         "classes": classes}
+            ros2_opts = {
+                "odom_topic": odom_topic,
+                "detections_topic": detections_topic,
+                "classes": classes,
+            }
         ds = open_dataset(dataset, seed=seed, ros2=ros2_opts)
     except (ConfigError, RunError, DatasetError, ValueError) as exc:
         _fail(str(exc))
@@ -203,6 +206,33 @@ def evaluate_cmd(
     if metrics_json:
         Path(metrics_json).write_text(json.dumps(metrics, indent=2), encoding="utf-8")
     print_metrics(metrics, f"{result.name} on {ds.name}")
+
+
+@app.command("bench")
+def bench_cmd(
+    out: Annotated[Path, typer.Option(help="output folder for report.md and results.json")] = Path(
+        "bench-out"
+    ),
+    datasets: Annotated[str, typer.Option(help="comma-separated data sets")] = (
+        "sim:office,sim:aliased,sim:noisy-classifier,sim:clutter"
+    ),
+    strategies: Annotated[str, typer.Option(help="comma-separated strategies")] = (
+        "oracle,bpda-gmm,nn,jcbb,pda-fixed,maxmix-fixed"
+    ),
+    seeds: Annotated[str, typer.Option(help="comma-separated seeds")] = "1,2,3",
+    jobs: Annotated[int, typer.Option(help="local worker processes")] = 1,
+) -> None:
+    """Compare strategies on data sets and seeds side by side; writes OUT/report.md."""
+    from bpda_slam.app.bench import main_comparison
+
+    path = main_comparison(
+        out,
+        [d for d in datasets.split(",") if d],
+        [s for s in strategies.split(",") if s],
+        [int(x) for x in seeds.split(",") if x],
+        jobs,
+    )
+    typer.echo(f"wrote {path}")
 
 
 @app.command("demo")

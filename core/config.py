@@ -83,8 +83,10 @@ class BackendConfig(_Section):
     min_observations_to_couple: float = Field(3.0, ge=0)
     prior_sigma_rot: float = Field(1e-3, gt=0, description="rad, prior on X(0)")
     prior_sigma_trans: float = Field(1e-3, gt=0, description="m, prior on X(0)")
-    relinearize_threshold: float = Field(0.01, gt=0)
-    relinearize_skip: int = Field(1, ge=1)
+    relinearize_threshold: float = Field(
+        0.1, gt=0, description="iSAM2 relinearisation threshold (GTSAM's default)"
+    )
+    relinearize_skip: int = Field(10, ge=1, description="iSAM2 relinearizeSkip (GTSAM's default)")
     final_max_iterations: int = Field(20, ge=0)
     final_tolerance: float = Field(1e-5, gt=0, description="m/rad change that ends iteration")
     recovery_prior_sigma: float = Field(10.0, gt=0, description="weak prior used on recovery")
