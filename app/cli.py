@@ -138,9 +138,15 @@ def run_cmd(
         str | None, typer.Option(help="ROS 2: vision_msgs/Detection3DArray topic")
     ] = None,
     classes: Annotated[str | None, typer.Option(help="ROS 2: class names, comma-separated")] = None,
+    log: Annotated[
+        Path | None, typer.Option(help="write a run log (MCAP, opens in the viewer)")
+    ] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar or table")] = False,
 ) -> None:
-    """Run an association strategy over a data set and print its metrics."""
+    """Run an association strategy over a data set and print its metrics.
+
+    DATASET may also be a run log: its inputs are replayed with this run's configuration.
+    """
     from bpda_slam.app.run import RunError, build_config, run, write_export, write_tum
     from bpda_slam.app.sinks import ProgressSink
     from bpda_slam.core.config import ConfigError
@@ -165,7 +171,7 @@ def run_cmd(
         _fail(str(exc))
     sinks = [] if quiet else [ProgressSink(f"{cfg.strategy.value} on {ds.name}")]
     try:
-        outcome = run(ds, cfg, sinks)
+        outcome = run(ds, cfg, sinks, log=log)
     except ValueError as exc:
         _fail(str(exc))
     if export:
@@ -206,6 +212,83 @@ def evaluate_cmd(
     if metrics_json:
         Path(metrics_json).write_text(json.dumps(metrics, indent=2), encoding="utf-8")
     print_metrics(metrics, f"{result.name} on {ds.name}")
+
+
+@app.command("inspect")
+def inspect_cmd(
+    path: Annotated[Path, typer.Argument(help="a run log, a scenario file or a ROS 2 bag")],
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """Summarise a run log (frames, strategy, config, metrics, decisions, bytes per channel), or
+    list the topics of a ROS 2 bag, or the contents of a scenario file."""
+    from bpda_slam.datasets.ros2 import is_ros2_bag, list_topics
+
+    if not path.exists():
+        _fail(f"{path}: no such file or directory")
+    if is_ros2_bag(path):
+        topics = list_topics(path)
+        if as_json:
+            typer.echo(
+                json.dumps([t._asdict() if hasattr(t, "_asdict") else vars(t) for t in topics])
+            )
+            return
+        typer.echo(f"{path}: ROS 2 bag, {len(topics)} topics")
+        for t in topics:
+            typer.echo(f"  {t.name:<32} {t.type:<40} {t.count} messages")
+        return
+    from bpda_slam.datasets.runlog import RunLogError, summarize_log
+
+    try:
+        summary = summarize_log(path)
+    except RunLogError:
+        from bpda_slam.datasets.scenario import ScenarioError, read_scenario
+
+        try:
+            ds = read_scenario(path)
+        except ScenarioError as exc:
+            _fail(str(exc))
+        n_det = sum(len(f.detections) for f in ds)
+        info = {
+            "scenario": str(path),
+            "frames": len(ds),
+            "detections": n_det,
+            "classes": list(ds.class_names),
+            "skipped_detections": ds.skipped_detections,
+            "ground_truth": ds.ground_truth_landmarks is not None,
+            "truncated": ds.extra.get("truncated"),
+        }
+        typer.echo(json.dumps(info, indent=None if as_json else 2))
+        return
+    if as_json:
+        typer.echo(json.dumps(summary, default=str))
+        return
+    _print_log_summary(path, summary)
+
+
+def _print_log_summary(path: Path, s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    con.print(f"[bold]{path}[/bold]: run log")
+    for key in ("strategy", "dataset", "frames", "complete", "truncated", "created"):
+        if key in s and s[key] is not None:
+            con.print(f"  {key}: {s[key]}")
+    for key in ("decisions", "counts"):
+        if isinstance(s.get(key), dict):
+            con.print(f"  {key}: " + ", ".join(f"{k} {v}" for k, v in s[key].items()))
+    if isinstance(s.get("metrics"), dict):
+        print_metrics(s["metrics"], "metrics")
+    sizes = s.get("bytes_per_topic") or s.get("channel_bytes") or {}
+    if sizes:
+        t = Table(title="bytes per channel")
+        t.add_column("channel")
+        t.add_column("bytes", justify="right")
+        for k, v in sorted(sizes.items(), key=lambda kv: -kv[1]):
+            t.add_row(k, f"{v:,}")
+        con.print(t)
+    if isinstance(s.get("config"), dict):
+        con.print("  config: " + json.dumps(s["config"]))
 
 
 @app.command("bench")

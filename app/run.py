@@ -110,15 +110,32 @@ def run(
     config: Config,
     sinks: Sequence[Sink] = (),
     *,
+    log: str | Path | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> RunOutcome:
-    """Run ``config.strategy`` over ``dataset`` (a data set or a spec such as ``sim:office``)."""
+    """Run ``config.strategy`` over ``dataset`` (a data set or a spec such as ``sim:office``).
+
+    With ``log``, a run log (DESIGN.md §6) is written incrementally to that path, the metrics
+    included once the run has finished.
+    """
     ds = open_dataset(dataset) if isinstance(dataset, str) else dataset
     estimator = Estimator(config, ds.class_names, ds.sensor)
-    summary = run_pipeline(ds, estimator, sinks, should_stop=should_stop)
-    metrics = compute_metrics(ds, summary, config)
-    metrics["backend_recoveries"] = summary.backend_recoveries
-    metrics.update({f"{k}_decisions": v for k, v in summary.extra.get("counts", {}).items()})
+    writer = None
+    if log is not None:
+        from bpda_slam.datasets.runlog import RunLogWriter
+
+        writer = RunLogWriter(log)
+        sinks = [*sinks, writer]
+    try:
+        summary = run_pipeline(ds, estimator, sinks, should_stop=should_stop)
+        metrics = compute_metrics(ds, summary, config)
+        metrics["backend_recoveries"] = summary.backend_recoveries
+        metrics.update({f"{k}_decisions": v for k, v in summary.extra.get("counts", {}).items()})
+        if writer is not None:
+            writer.write_metrics(metrics)
+    finally:
+        if writer is not None:
+            writer.close()
     return RunOutcome(ds, config, summary, metrics)
 
 

@@ -1,0 +1,936 @@
+"""iSAM2 back-end with max-mixture semantic factors (DESIGN.md §3).
+
+Variables are ``X(t)`` (Pose3, one per frame) and ``L(j)`` (Point3, one per landmark). The
+first pose gets a prior, every later pose a ``BetweenFactorPose3`` from the previous one, and
+every associated detection one max-mixture semantic factor (:mod:`.factors`). Each
+:meth:`Backend.update` submits only what was added, removed or re-linearised since the
+previous one: a fresh ``NonlinearFactorGraph`` and ``Values`` per step, removals through
+iSAM2's remove-indices argument (STYLE.md "Clean incremental GTSAM updates").
+
+**How semantic factors reach iSAM2.** A ``gtsam.CustomFactor`` evaluated by iSAM2 costs time
+proportional to the *whole* estimate on every call: the Python binding copies iSAM2's
+``Values`` (all poses and landmarks) into a new Python object for each callback (measured:
+0.4 ms per call with 1,000 poses in iSAM2, 2 ms with 5,000, 13 ms with 20,000; a built-in
+factor costs microseconds). So by default (``linearize_in_python=True``) the back-end
+linearises each semantic factor itself, on its own (Python-owned) cached estimate, and gives
+iSAM2 the result as a ``gtsam.LinearContainerFactor`` (C++: iSAM2 moves its right-hand side
+with the variables, first order, without calling Python). The max-mixture rule "at every
+linearisation the cheapest component wins" is kept by re-linearising, at the start of every
+update, the semantic factors whose variables moved enough since their linearisation
+(:meth:`Backend._refresh_moved`; iSAM2 relinearises the odometry by its own threshold), and
+:meth:`Backend.finalize` re-linearises everything, so the exported estimate is the batch
+optimum (to 1e-7 in the tests). The linear factor involves only the winning component's keys
+(``[X(t), L(j)]``, or ``[L(j)]`` when decoupled): a landmark that wins nowhere is simply not in
+iSAM2 (it cannot make the system indeterminate) and keeps its last value until it wins
+somewhere. ``linearize_in_python=False`` puts the ``CustomFactor`` itself in iSAM2 (the
+reference behaviour, fine for small problems).
+
+**Landmark bookkeeping.** A landmark's value lives in iSAM2 only while some submitted factor
+involves it; iSAM2 drops a variable together with its last factor, so a landmark that loses
+all of them (its factors removed with another landmark, or it stopped winning) keeps its last
+estimate here and is re-inserted when a factor involves it again. A landmark added with no
+factor waits the same way (iSAM2 would accept the value, but nothing would constrain it).
+
+**Robustness.** An update that GTSAM finds indeterminate or too poorly conditioned
+("Indeterminant linear system detected while working near variable ..."; GTSAM 4.3 spells it
+"Indeterminate") never ends the run. A failed ``ISAM2.update`` has already inserted the new
+factors (at slots it never reported) and lost part of its Bayes tree, so that object is not
+trusted again: the back-end adds a weak prior (``recovery_prior_sigma``, at the variable's
+current value) on the variables it diagnoses (:meth:`Backend._diagnose`) and rebuilds iSAM2
+from its registry of active factors, at the failed object's linearisation point (valid: it
+only moves by relinearisation with the previous, successful delta). Each prior is one
+``RecoveryEvent`` and one count of ``recoveries``; the priors stay (they go with their
+landmark). A long open chain of poses is a real case: with GTSAM's default Cholesky
+factorisation an odometry-only chain of a few thousand poses is reported as "nearly
+indeterminate" (measured here: 5,000 poses in one batch, ~3,400 incrementally).
+"""
+
+from __future__ import annotations
+
+import bisect
+import re
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+
+from .config import BackendConfig
+from .factors import FactorError, MaxMixtureFactor, MixtureComponent, semantic_components
+from .types import Odometry
+
+_LANDMARK_CHR = ord("l")
+_CHR_SHIFT = 56  # gtsam.Symbol keys: the character in the top byte, the index below
+_INDEX_MASK = (1 << _CHR_SHIFT) - 1
+_LINEAR_SLACK = 100.0  # position moves (x threshold) the linear model absorbs, see _refresh_moved
+_CROSS_TOLERANCE = 10.0  # rotation x position moves (x threshold^2) it absorbs, ditto
+_INDETERMINATE = re.compile(r"indetermina(?:n)?te", re.IGNORECASE)
+_NEAR_VARIABLE = re.compile(r"near variable\s+(\d+)")
+
+
+class BackendError(RuntimeError):
+    """Misuse of the back-end (unknown frame or landmark, duplicate detection) or an iSAM2
+    failure the back-end could not recover from."""
+
+
+@dataclass(frozen=True)
+class RecoveryEvent:
+    """One recovery from an ill-posed update: the latest frame, the variable that received a
+    weak prior (``"l12"``, ``"x5"``) and why (GTSAM's message, shortened)."""
+
+    frame: int
+    key: str
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class SemanticSpec:
+    """What a semantic factor was built from, kept so it can be rebuilt without a landmark."""
+
+    frame: int
+    detection_index: int
+    z: np.ndarray
+    R: np.ndarray
+    candidates: tuple[tuple[int, float], ...]
+    null_weight: float | None
+    decouple_pose: bool
+    state: MaxMixtureFactor
+
+
+@dataclass(slots=True)
+class _Entry:
+    keys: tuple[int, ...]  # every variable the factor refers to (bookkeeping, removal)
+    kind: str  # "prior" | "odometry" | "semantic" | "recovery"
+    factor: gtsam.NonlinearFactor | None = None  # what iSAM2 holds; None: linearise first
+    isam_keys: tuple[int, ...] = ()  # the keys of ``factor``
+    semantic: SemanticSpec | None = None
+    index: int | None = None  # iSAM2 factor slot; None until submitted
+    winner: int = -1  # the max-mixture component linearised (python linearisation)
+
+
+def _is_indeterminate(exc: BaseException) -> bool:
+    return _INDETERMINATE.search(str(exc)) is not None
+
+
+def _key_name(key: int) -> str:
+    return gtsam.DefaultKeyFormatter(key)
+
+
+def _short(message: str) -> str:
+    text = " ".join(message.split())
+    return text.split(" Thrown when")[0][:200]
+
+
+def _is_landmark(key: int) -> bool:
+    return key >> _CHR_SHIFT == _LANDMARK_CHR
+
+
+def _index(key: int) -> int:
+    return key & _INDEX_MASK
+
+
+def _pose_row(pose: gtsam.Pose3) -> np.ndarray:
+    """``[R row-major (9), t (3)]``, the row layout of ``gtsam.utilities.extractPose3``."""
+    M = pose.matrix()
+    return np.concatenate((M[:3, :3].ravel(), M[:3, 3]))
+
+
+class Backend:
+    """iSAM2 over poses, landmarks and max-mixture semantic factors (DESIGN.md §3).
+
+    Takes plain arguments (:meth:`from_config` maps a ``BackendConfig``). The backend mode
+    (coupled/decoupled/adaptive) is the caller's decision per factor:
+    ``add_semantic_factor(..., decouple_pose=...)``. ``linearize_in_python`` chooses how
+    semantic factors reach iSAM2 (module docstring); ``factorization`` is iSAM2's
+    (``"QR"`` is slower but does not report long, well-posed pose chains as indeterminate).
+
+    Typical use, once per frame: :meth:`add_pose`, :meth:`add_landmark` for births,
+    :meth:`add_semantic_factor` per associated detection, :meth:`remove_landmark` for
+    discarded ones, then :meth:`update`; read :meth:`pose`, :meth:`landmarks`,
+    :meth:`trajectory`. After the last frame, :meth:`finalize`.
+    """
+
+    def __init__(
+        self,
+        *,
+        null_sigma_scale: float = 30.0,
+        null_weight_floor: float = 0.01,
+        prior_sigma_rot: float = 1e-3,
+        prior_sigma_trans: float = 1e-3,
+        relinearize_threshold: float = 0.01,
+        relinearize_skip: int = 1,
+        final_max_iterations: int = 20,
+        final_tolerance: float = 1e-5,
+        recovery_prior_sigma: float = 10.0,
+        max_recovery_attempts: int = 10,
+        linearize_in_python: bool = True,
+        factorization: str = "CHOLESKY",
+    ) -> None:
+        self.null_sigma_scale = float(null_sigma_scale)
+        self.null_weight_floor = float(null_weight_floor)
+        self.relinearize_threshold = float(relinearize_threshold)
+        self.relinearize_skip = int(relinearize_skip)
+        self.final_max_iterations = int(final_max_iterations)
+        self.final_tolerance = float(final_tolerance)
+        self.recovery_prior_sigma = float(recovery_prior_sigma)
+        self.max_recovery_attempts = int(max_recovery_attempts)
+        self.linearize_in_python = bool(linearize_in_python)
+        self._prior_noise = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([prior_sigma_rot] * 3 + [prior_sigma_trans] * 3, dtype=float)
+        )
+        if factorization not in ("CHOLESKY", "QR"):
+            raise BackendError(f"factorization must be CHOLESKY or QR, got {factorization!r}")
+        self._params = gtsam.ISAM2Params()
+        self._params.setFactorization(factorization)
+        self._params.setRelinearizeThreshold(self.relinearize_threshold)
+        self._params.relinearizeSkip = self.relinearize_skip
+        self._isam = gtsam.ISAM2(self._params)
+
+        self._entries: dict[int, _Entry] = {}
+        self._next_handle = 0
+        self._pending: dict[int, None] = {}  # ordered set of handles to submit
+        self._pending_remove: list[int] = []  # iSAM2 slots
+        self._refs: dict[int, set[int]] = {}  # key -> handles of factors referring to it
+        self._isam_count: dict[int, int] = {}  # key -> factors (with a factor) involving it
+        self._detections: dict[tuple[int, int], int] = {}
+
+        self._frames: list[int] = []
+        self._pose_pending: dict[int, gtsam.Pose3] = {}
+        self._landmarks_known: set[int] = set()
+        self._landmarks_in_isam: set[int] = set()
+        self._landmark_hold: dict[int, np.ndarray] = {}  # values not (or no longer) in iSAM2
+        self._dropped: set[int] = set()  # landmarks whose iSAM2 factor count reached zero
+        self._removed_since_update: set[int] = set()
+        self._estimate: gtsam.Values | None = None  # cache of calculateEstimate() per update
+        # python linearisation: each variable's value when its semantic factors were last
+        # linearised (lin) and last checked for a change of winner (chk); pose rows by frame
+        # position in extractPose3's layout
+        self._lin_pose = np.zeros((0, 12))
+        self._chk_pose = np.zeros((0, 12))
+        self._lin_landmark: dict[int, np.ndarray] = {}
+        self._chk_landmark: dict[int, np.ndarray] = {}
+        self._n_submits = 0
+
+        self.recoveries = 0
+        self.recovery_events: list[RecoveryEvent] = []
+        self.update_ms: list[float] = []
+        self.relinearized: list[int] = []  # semantic factors re-linearised per update
+
+    @classmethod
+    def from_config(cls, config: BackendConfig) -> Backend:
+        """The back-end of a ``BackendConfig`` section (``mode`` and
+        ``min_observations_to_couple`` are the estimator's: it decides ``decouple_pose``)."""
+        return cls(
+            null_sigma_scale=config.null_sigma_scale,
+            null_weight_floor=config.null_weight_floor,
+            prior_sigma_rot=config.prior_sigma_rot,
+            prior_sigma_trans=config.prior_sigma_trans,
+            relinearize_threshold=config.relinearize_threshold,
+            relinearize_skip=config.relinearize_skip,
+            final_max_iterations=config.final_max_iterations,
+            final_tolerance=config.final_tolerance,
+            recovery_prior_sigma=config.recovery_prior_sigma,
+        )
+
+    # ------------------------------------------------------------------ inspection
+    @property
+    def isam(self) -> gtsam.ISAM2:
+        """The current iSAM2 object (replaced after a recovery); for inspection only."""
+        return self._isam
+
+    @property
+    def frames(self) -> list[int]:
+        """Frames with a pose, in order."""
+        return list(self._frames)
+
+    def num_factors(self) -> int:
+        """Active factors (submitted or pending)."""
+        return len(self._entries)
+
+    def factor_graph(self) -> gtsam.NonlinearFactorGraph:
+        """All active factors as one nonlinear graph (semantic factors as their exact
+        ``CustomFactor``), for a batch solve or debugging."""
+        graph = gtsam.NonlinearFactorGraph()
+        for entry in self._entries.values():
+            if entry.semantic is not None:
+                graph.add(entry.semantic.state.to_gtsam())
+            else:
+                graph.add(entry.factor)
+        return graph
+
+    def semantic_factor(self, handle: int) -> SemanticSpec:
+        """What the semantic factor ``handle`` was built from."""
+        entry = self._entries.get(handle)
+        if entry is None or entry.semantic is None:
+            raise BackendError(f"no semantic factor with handle {handle}")
+        return entry.semantic
+
+    def detection_handles(self) -> dict[tuple[int, int], int]:
+        """``(frame, detection_index) -> handle`` of every active semantic factor."""
+        return dict(self._detections)
+
+    # ------------------------------------------------------------------ building the graph
+    def add_pose(
+        self, frame: int, T_world_body_init: np.ndarray, odometry: Odometry | None
+    ) -> None:
+        """Add ``X(frame)`` initialised at ``T_world_body_init`` (4x4).
+
+        The first pose gets a prior at its initial value (``prior_sigma_rot``/``_trans``) and
+        ``odometry`` is ignored; every later pose needs ``odometry`` and gets a
+        ``BetweenFactorPose3`` from the previous frame with its covariance (GTSAM tangent
+        order rx, ry, rz, tx, ty, tz). Frames must increase.
+        """
+        frame = int(frame)
+        if self._frames and frame <= self._frames[-1]:
+            raise BackendError(f"frame {frame}: frames must increase (last {self._frames[-1]})")
+        T = np.asarray(T_world_body_init, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise BackendError(f"frame {frame}: initial pose must be a finite 4x4 matrix")
+        try:
+            pose = gtsam.Pose3(T)
+        except (RuntimeError, ValueError) as exc:
+            raise BackendError(f"frame {frame}: initial pose is not a rigid transform") from exc
+        if not self._frames:
+            factor = gtsam.PriorFactorPose3(X(frame), pose, self._prior_noise)
+            self._register(_Entry((X(frame),), "prior", factor, (X(frame),)))
+        else:
+            if odometry is None:
+                raise BackendError(f"frame {frame}: odometry is required after the first frame")
+            noise = gtsam.noiseModel.Gaussian.Covariance(odometry.covariance)
+            keys = (X(self._frames[-1]), X(frame))
+            factor = gtsam.BetweenFactorPose3(*keys, gtsam.Pose3(odometry.T_prev_curr), noise)
+            self._register(_Entry(keys, "odometry", factor, keys))
+        self._frames.append(frame)
+        self._pose_pending[frame] = pose
+
+    def add_landmark(self, j: int, p_world_init: np.ndarray) -> None:
+        """Declare landmark ``L(j)`` initialised at ``p_world_init`` (3,). It enters iSAM2
+        with the first factor that involves it."""
+        j = int(j)
+        if j in self._landmarks_known:
+            raise BackendError(f"landmark {j} already exists")
+        if j in self._removed_since_update:
+            raise BackendError(f"landmark {j}: removed in this step; call update() before reuse")
+        p = np.asarray(p_world_init, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise BackendError(f"landmark {j}: initial position must be a finite (3,) vector")
+        self._landmarks_known.add(j)
+        self._landmark_hold[j] = p.copy()
+
+    def add_semantic_factor(
+        self,
+        frame: int,
+        detection_index: int,
+        z: np.ndarray,
+        R: np.ndarray,
+        components: Sequence[tuple[int, float]],
+        null_weight: float | None,
+        decouple_pose: bool = False,
+    ) -> int:
+        """Add the max-mixture factor of one detection (DESIGN.md §3); returns its handle.
+
+        ``components`` are ``(landmark id, weight)``, the dominant landmark first; each gets
+        the detection covariance ``R`` (3x3, body frame) for the body-frame position ``z``.
+        ``null_weight`` adds the null component on the dominant landmark (weight
+        ``max(null_weight, null_weight_floor)``, covariance ``R * null_sigma_scale**2``);
+        ``None`` builds the factor without one. ``decouple_pose`` zeroes the pose Jacobian.
+        """
+        frame, detection_index = int(frame), int(detection_index)
+        where = f"frame {frame} detection {detection_index}"
+        if not self._has_pose(frame):
+            raise BackendError(f"frame {frame}: no pose for a semantic factor")
+        if (frame, detection_index) in self._detections:
+            raise BackendError(f"{where}: already has a factor")
+        candidates = tuple((int(j), float(w)) for j, w in components)
+        if not candidates:
+            raise BackendError(f"{where}: no components")
+        ids = [j for j, _ in candidates]
+        if len(set(ids)) != len(ids):
+            raise BackendError(f"{where}: repeated landmark in {ids}")
+        for j in ids:
+            if j not in self._landmarks_known:
+                raise BackendError(f"{where}: unknown landmark {j}")
+        spec = self._build(
+            frame,
+            detection_index,
+            np.asarray(z, dtype=float),
+            np.asarray(R, dtype=float),  # shape, symmetry, definiteness: checked by the factor
+            candidates,
+            None if null_weight is None else float(null_weight),
+            bool(decouple_pose),
+        )
+        handle = self._register(self._semantic_entry(spec))
+        self._detections[(frame, detection_index)] = handle
+        return handle
+
+    def set_decouple_pose(self, handle: int, decouple_pose: bool) -> None:
+        """Rebuild semantic factor ``handle`` with a new ``decouple_pose`` (e.g. the adaptive
+        mode coupling a landmark once it has been seen often enough)."""
+        spec = self.semantic_factor(handle)
+        if spec.decouple_pose == bool(decouple_pose):
+            return
+        new = self._build(
+            spec.frame,
+            spec.detection_index,
+            spec.z,
+            spec.R,
+            spec.candidates,
+            spec.null_weight,
+            bool(decouple_pose),
+        )
+        self._unregister(handle)
+        self._register(self._semantic_entry(new), handle)
+
+    def remove_semantic_factor(self, handle: int) -> None:
+        """Remove one semantic factor (its detection no longer constrains the graph)."""
+        spec = self.semantic_factor(handle)
+        self._unregister(handle)
+        del self._detections[(spec.frame, spec.detection_index)]
+
+    def remove_landmark(self, j: int) -> list[tuple[int, int]]:
+        """Remove ``L(j)`` and every factor that refers to it (DESIGN.md §2.7 discard).
+
+        Factors where ``j`` was a non-dominant component are rebuilt without it; factors where
+        it was dominant are removed and their ``(frame, detection_index)`` returned (those
+        detections become rejected). Takes effect at the next :meth:`update`.
+        """
+        j = int(j)
+        if j not in self._landmarks_known:
+            raise BackendError(f"landmark {j} does not exist")
+        rejected: list[tuple[int, int]] = []
+        for handle in sorted(self._refs.get(L(j), ())):
+            spec = self._entries[handle].semantic
+            self._unregister(handle)
+            if spec is None:  # a recovery prior on L(j)
+                continue
+            if spec.candidates[0][0] == j:
+                del self._detections[(spec.frame, spec.detection_index)]
+                rejected.append((spec.frame, spec.detection_index))
+            else:
+                kept = tuple(c for c in spec.candidates if c[0] != j)
+                new = self._build(
+                    spec.frame,
+                    spec.detection_index,
+                    spec.z,
+                    spec.R,
+                    kept,
+                    spec.null_weight,
+                    spec.decouple_pose,
+                )
+                self._register(self._semantic_entry(new), handle)
+        self._landmarks_known.discard(j)
+        self._landmark_hold.pop(j, None)
+        self._removed_since_update.add(j)
+        return rejected
+
+    # ------------------------------------------------------------------ solving
+    def update(self) -> float:
+        """Submit what was added, removed or needs re-linearising since the last update;
+        returns the milliseconds spent. Recovers from an indeterminate system (module
+        docstring), recording the event."""
+        t0 = time.perf_counter()
+        self._submit(refresh=self._n_submits % self.relinearize_skip == 0)
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.update_ms.append(ms)
+        return ms
+
+    def finalize(self) -> int:
+        """Iterate until the estimate changes by less than ``final_tolerance`` (max abs change
+        of a rotation entry, a translation or a landmark coordinate) or
+        ``final_max_iterations`` (DESIGN.md §3); returns the iterations used. Pending changes
+        are submitted first (not counted).
+
+        Each iteration is a full Gauss-Newton step: iSAM2 is rebuilt with every factor
+        linearised at the current estimate (each semantic factor choosing its winner there).
+        Plain ``isam.update()`` calls would stop short: iSAM2 never relinearises a variable
+        whose delta is below ``relinearize_threshold``, which leaves the estimate about
+        ``threshold**2`` away from the optimum. Costs one batch linearisation per iteration.
+        """
+        if self._pending or self._pending_remove or self._pose_pending:
+            self.update()
+        if not self._frames:
+            return 0
+        prev = self._estimate_arrays()
+        for it in range(1, self.final_max_iterations + 1):
+            self._relinearize_all()
+            cur = self._estimate_arrays()
+            change = max(
+                (float(np.max(np.abs(a - b))) for a, b in zip(prev, cur, strict=True) if a.size),
+                default=0.0,
+            )
+            prev = cur
+            if change < self.final_tolerance:
+                return it
+        return self.final_max_iterations
+
+    # ------------------------------------------------------------------ estimates
+    def pose(self, frame: int) -> np.ndarray:
+        """Current estimate of ``T_world_body`` at ``frame`` (4x4); the initial value until
+        the pose has been submitted."""
+        frame = int(frame)
+        pending = self._pose_pending.get(frame)
+        if pending is not None:
+            return pending.matrix()
+        if not self._has_pose(frame):
+            raise BackendError(f"frame {frame}: no pose")
+        return self._isam.calculateEstimatePose3(X(frame)).matrix()
+
+    def landmark(self, j: int) -> np.ndarray:
+        """Current estimate of landmark ``j`` (3,) in the world."""
+        return self.landmarks([j])[0]
+
+    def landmarks(self, ids: Iterable[int]) -> np.ndarray:
+        """Estimates of several landmarks, shape (M, 3) in the order of ``ids``."""
+        ids = [int(j) for j in ids]
+        out = np.empty((len(ids), 3))
+        hold, isam, known = self._landmark_hold, self._isam, self._landmarks_known
+        for row, j in enumerate(ids):
+            held = hold.get(j)
+            if held is not None:
+                out[row] = held
+            elif j in known:
+                out[row] = isam.calculateEstimatePoint3(L(j))
+            else:
+                raise BackendError(f"landmark {j} does not exist")
+        return out
+
+    def landmark_ids(self) -> list[int]:
+        """Landmarks the back-end knows (added and not removed), sorted."""
+        return sorted(self._landmarks_known)
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(frames (N,), T_world_body (N, 4, 4))`` of every pose; vectorised over
+        ``gtsam.utilities.extractPose3`` (rows ``[R row-major (9), t (3)]`` in key order,
+        which is frame order) of the cached iSAM2 estimate."""
+        frames = np.asarray(self._frames, dtype=np.int64)
+        T = np.zeros((len(frames), 4, 4))
+        T[:, 3, 3] = 1.0
+        n_isam = len(frames) - len(self._pose_pending)
+        if n_isam:
+            rows = gtsam.utilities.extractPose3(self._current_estimate())
+            if rows.shape[0] != n_isam:
+                raise BackendError(
+                    f"iSAM2 holds {rows.shape[0]} poses, the back-end expects {n_isam}"
+                )
+            T[:n_isam, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+            T[:n_isam, :3, 3] = rows[:, 9:]
+        for i in range(n_isam, len(frames)):
+            T[i] = self._pose_pending[int(frames[i])].matrix()
+        return frames, T
+
+    # ------------------------------------------------------------------ internals: registry
+    def _has_pose(self, frame: int) -> bool:
+        i = bisect.bisect_left(self._frames, frame)  # frames increase
+        return i < len(self._frames) and self._frames[i] == frame
+
+    def _build(
+        self,
+        frame: int,
+        detection_index: int,
+        z: np.ndarray,
+        R: np.ndarray,
+        candidates: tuple[tuple[int, float], ...],
+        null_weight: float | None,
+        decouple_pose: bool,
+    ) -> SemanticSpec:
+        try:
+            if null_weight is None:
+                comps = [MixtureComponent(j, w, R) for j, w in candidates]
+            else:
+                comps = semantic_components(
+                    candidates, R, null_weight, self.null_sigma_scale, self.null_weight_floor
+                )
+            state = MaxMixtureFactor(frame, z, comps, decouple_pose)
+        except FactorError as exc:
+            raise BackendError(f"frame {frame} detection {detection_index}: {exc}") from exc
+        return SemanticSpec(
+            frame, detection_index, z, R, candidates, null_weight, decouple_pose, state
+        )
+
+    def _semantic_entry(self, spec: SemanticSpec) -> _Entry:
+        keys = tuple(spec.state.keys)
+        if self.linearize_in_python:
+            return _Entry(keys, "semantic", semantic=spec)  # linearised when submitted
+        return _Entry(keys, "semantic", spec.state.to_gtsam(), keys, spec)
+
+    def _register(self, entry: _Entry, handle: int | None = None) -> int:
+        if handle is None:
+            handle = self._next_handle
+            self._next_handle += 1
+        self._entries[handle] = entry
+        self._pending[handle] = None
+        for key in entry.keys:
+            self._refs.setdefault(key, set()).add(handle)
+        if entry.factor is not None:
+            self._count(entry.isam_keys, +1)
+        return handle
+
+    def _unregister(self, handle: int) -> _Entry:
+        entry = self._entries.pop(handle)
+        self._withdraw(handle, entry)
+        self._pending.pop(handle, None)
+        for key in entry.keys:
+            refs = self._refs[key]
+            refs.discard(handle)
+            if not refs:
+                del self._refs[key]
+        return entry
+
+    def _withdraw(self, handle: int, entry: _Entry) -> None:
+        """Take ``entry``'s factor out of iSAM2 (or out of the pending batch)."""
+        if entry.index is not None:
+            self._pending_remove.append(entry.index)
+            entry.index = None
+        if entry.factor is not None:
+            self._count(entry.isam_keys, -1)
+            if entry.semantic is not None and self.linearize_in_python:
+                entry.factor, entry.isam_keys = None, ()
+
+    def _count(self, keys: tuple[int, ...], step: int) -> None:
+        counts = self._isam_count
+        for key in keys:
+            n = counts.get(key, 0) + step
+            if n:
+                counts[key] = n
+            else:
+                del counts[key]
+                if _is_landmark(key):
+                    self._dropped.add(_index(key))
+
+    # ------------------------------------------------------------------ internals: updates
+    def _current_estimate(self) -> gtsam.Values:
+        if self._estimate is None:
+            self._estimate = self._isam.calculateEstimate()
+        return self._estimate
+
+    def _working_values(self, keys: Iterable[int]) -> gtsam.Values:
+        """The cached estimate, completed with the initial or held value of any of ``keys``
+        not in iSAM2 yet (the cache is discarded at the end of the update)."""
+        work = self._current_estimate()
+        for key in keys:
+            if not work.exists(key):
+                if _is_landmark(key):
+                    work.insert(key, self._landmark_hold[_index(key)])
+                else:
+                    work.insert(key, self._pose_pending[_index(key)])
+        return work
+
+    def _refresh_moved(self) -> int:
+        """Python linearisation: withdraw the semantic factors that need linearising again, so
+        that they are linearised (max-mixture winner included) in this update.
+
+        ``h = R_wb^T (l - t_wb)`` is linear in the landmark and the pose's translation: the
+        linear model is exact for those, only rotation bends it (through the cross term
+        ``skew(delta q) delta theta``). With ``thr = relinearize_threshold``, a pose's
+        semantic factors are re-linearised when, since their linearisation, its rotation
+        moved by more than ``thr`` (max abs change of a rotation-matrix entry), or rotation
+        times position change exceeds ``_CROSS_TOLERANCE * thr**2`` (the cross term; 1 mm at
+        0.01, the size of the second-order error iSAM2's own threshold leaves for a landmark
+        10 m away), or its position moved by more than ``_LINEAR_SLACK * thr``; a landmark's
+        when it moved by more than ``_LINEAR_SLACK * thr``. When a variable moved by more
+        than ``thr`` but less than that, only the winner of each of its factors is
+        re-evaluated, and a factor is re-linearised if its winner changed. :meth:`finalize`
+        re-linearises everything.
+        """
+        n_isam = len(self._frames) - len(self._pose_pending)
+        if n_isam == 0:
+            return 0
+        est = self._current_estimate()
+        thr = self.relinearize_threshold
+        far = _LINEAR_SLACK * thr
+        relin: list[int] = []
+        check: list[int] = []
+        rows = gtsam.utilities.extractPose3(est)
+        lin, chk = self._lin_pose[:n_isam], self._chk_pose[:n_isam]
+        d_rot = np.max(np.abs(rows[:, :9] - lin[:, :9]), axis=1)
+        d_pos = np.max(np.abs(rows[:, 9:] - lin[:, 9:]), axis=1)
+        again = (d_rot > thr) | (d_rot * d_pos > _CROSS_TOLERANCE * thr * thr) | (d_pos > far)
+        looked = ~again & (np.max(np.abs(rows - chk), axis=1) > thr)
+        for i in np.flatnonzero(again):
+            lin[i] = chk[i] = rows[i]
+            relin.append(X(self._frames[int(i)]))
+        for i in np.flatnonzero(looked):
+            chk[i] = rows[i]
+            check.append(X(self._frames[int(i)]))
+        if self._landmarks_in_isam:
+            ids = sorted(self._landmarks_in_isam)  # the key order of extractPoint3's rows
+            pts = gtsam.utilities.extractPoint3(est)
+            lin_l = np.array([self._lin_landmark[j] for j in ids])
+            chk_l = np.array([self._chk_landmark[j] for j in ids])
+            again_l = np.max(np.abs(pts - lin_l), axis=1) > far
+            looked_l = ~again_l & (np.max(np.abs(pts - chk_l), axis=1) > thr)
+            for i in np.flatnonzero(again_l):
+                j = ids[int(i)]
+                self._lin_landmark[j] = self._chk_landmark[j] = pts[i]
+                relin.append(L(j))
+            for i in np.flatnonzero(looked_l):
+                j = ids[int(i)]
+                self._chk_landmark[j] = pts[i]
+                check.append(L(j))
+        entries = self._entries
+        handles: set[int] = set()
+        for key in relin:
+            handles.update(h for h in self._refs.get(key, ()) if entries[h].semantic is not None)
+        looked_at: set[int] = set()
+        for key in check:
+            looked_at.update(h for h in self._refs.get(key, ()) if entries[h].semantic is not None)
+        for h in looked_at - handles:
+            entry = entries[h]
+            if entry.factor is not None:
+                state = entry.semantic.state
+                if state.winner(self._working_values(entry.keys)) != entry.winner:
+                    handles.add(h)
+        for h in handles:
+            entry = entries[h]
+            if entry.factor is not None:
+                self._withdraw(h, entry)
+                self._pending[h] = None
+        return len(handles)
+
+    def _linearize_pending(self) -> None:
+        for h in self._pending:
+            entry = self._entries[h]
+            if entry.factor is None:
+                lin = entry.semantic.state.linearize(self._working_values(entry.keys))
+                entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
+                self._count(lin.keys, +1)
+
+    def _submit(self, refresh: bool) -> int:
+        """One iSAM2 update with the pending changes, recovering if it is indeterminate;
+        returns how many semantic factors were re-linearised."""
+        refreshed = self._refresh_moved() if refresh and self.linearize_in_python else 0
+        self._linearize_pending()
+        counts = self._isam_count
+        # landmarks whose last iSAM2 factor goes in this update: iSAM2 drops them; keep value
+        leaving = [j for j in self._dropped if j in self._landmarks_in_isam and L(j) not in counts]
+        for j in leaving:
+            if j in self._landmarks_known:
+                self._landmark_hold[j] = self._current_estimate().atPoint3(L(j))
+        self._dropped.clear()
+        entering = [j for j in self._landmark_hold if L(j) in counts]
+        new_values = gtsam.Values()
+        for j in entering:
+            if j not in leaving:
+                new_values.insert(L(j), self._landmark_hold[j])
+        for frame, pose in self._pose_pending.items():
+            new_values.insert(X(frame), pose)
+        handles = list(self._pending)
+        graph = gtsam.NonlinearFactorGraph()
+        for h in handles:
+            graph.add(self._entries[h].factor)
+        try:
+            result = self._isam.update(graph, new_values, self._pending_remove)
+        except RuntimeError as exc:
+            self._estimate = None  # completed with new values: not an estimate any more
+            if not _is_indeterminate(exc):
+                raise BackendError(
+                    f"iSAM2 update failed at frame {self._last_frame()}: {_short(str(exc))}"
+                ) from exc
+            self._recover(exc, new_values, handles)
+        else:
+            for h, index in zip(handles, result.getNewFactorsIndices(), strict=True):
+                self._entries[h].index = int(index)
+        # commit the bookkeeping of this update
+        for j in leaving:
+            self._landmarks_in_isam.discard(j)
+            self._lin_landmark.pop(j, None)
+            self._chk_landmark.pop(j, None)
+        for j in entering:
+            if j not in leaving:
+                self._lin_landmark[j] = self._chk_landmark[j] = self._landmark_hold.pop(j)
+                self._landmarks_in_isam.add(j)
+        if self._pose_pending:
+            n_old = len(self._frames) - len(self._pose_pending)
+            if len(self._lin_pose) < len(self._frames):  # grow by doubling
+                size = max(2 * len(self._lin_pose), len(self._frames), 64)
+                for name in ("_lin_pose", "_chk_pose"):
+                    grown = np.zeros((size, 12))
+                    grown[:n_old] = getattr(self, name)[:n_old]
+                    setattr(self, name, grown)
+            for i, p in enumerate(self._pose_pending.values(), start=n_old):
+                self._lin_pose[i] = self._chk_pose[i] = _pose_row(p)
+        self._pending.clear()
+        self._pending_remove = []
+        self._pose_pending.clear()
+        self._removed_since_update.clear()
+        self._estimate = None
+        self._n_submits += 1
+        self.relinearized.append(refreshed)
+        return refreshed
+
+    def _last_frame(self) -> int:
+        return self._frames[-1] if self._frames else -1
+
+    # ------------------------------------------------------------------ internals: recovery
+    def _relinearize_all(self) -> None:
+        """Rebuild iSAM2 with every factor linearised at the current estimate."""
+        est = self._current_estimate()
+        n_semantic = 0
+        if self.linearize_in_python:
+            for entry in self._entries.values():
+                if entry.semantic is not None:
+                    lin = entry.semantic.state.linearize(self._working_values(entry.keys))
+                    entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
+                    n_semantic += 1
+        self._isam_count = {}
+        for entry in self._entries.values():
+            self._count(entry.isam_keys, +1)
+        self._dropped.clear()
+        # every pose is in iSAM2 (odometry); landmarks: those some factor involves now
+        values = gtsam.Values(est)  # held landmarks were added to ``est`` above
+        in_isam: set[int] = set()
+        keys = est.keys()  # a KeyVector (gtsam.Values itself is not iterable)
+        for key in keys:
+            if _is_landmark(key):
+                if key in self._isam_count:
+                    in_isam.add(_index(key))
+                else:
+                    values.erase(key)
+        for j in self._landmarks_in_isam - in_isam:
+            if j in self._landmarks_known:
+                self._landmark_hold[j] = est.atPoint3(L(j))
+        for j in in_isam - self._landmarks_in_isam:
+            self._landmark_hold.pop(j, None)
+        self._landmarks_in_isam = in_isam
+        rows = gtsam.utilities.extractPose3(est)
+        self._lin_pose[: len(rows)] = self._chk_pose[: len(rows)] = rows
+        self._lin_landmark = {j: values.atPoint3(L(j)) for j in in_isam}
+        self._chk_landmark = dict(self._lin_landmark)
+        try:
+            self._rebuild(values)
+        except RuntimeError as exc:
+            if not _is_indeterminate(exc):
+                raise BackendError(
+                    f"iSAM2 rebuild failed after frame {self._last_frame()}: {_short(str(exc))}"
+                ) from exc
+            self._recover(exc, values, [])
+        self._estimate = None
+        self.relinearized.append(n_semantic)
+
+    def _rebuild(self, values: gtsam.Values) -> None:
+        """A fresh iSAM2 holding every registered factor, linearised at ``values``."""
+        self._isam = gtsam.ISAM2(self._params)
+        handles = list(self._entries)
+        graph = gtsam.NonlinearFactorGraph()
+        for h in handles:
+            graph.add(self._entries[h].factor)
+        result = self._isam.update(graph, values)
+        for h, index in zip(handles, result.getNewFactorsIndices(), strict=True):
+            self._entries[h].index = int(index)
+
+    def _recover(self, exc: RuntimeError, new_values: gtsam.Values, new_handles: list[int]) -> None:
+        """Weak priors on the indeterminate variables, then rebuild iSAM2 from the registry."""
+        theta = self._isam.getLinearizationPoint()
+        values = gtsam.Values()
+        for key in self._isam_count:
+            source = new_values if new_values.exists(key) else theta
+            if not source.exists(key):
+                raise BackendError(f"recovery: no value for {_key_name(key)}") from exc
+            if _is_landmark(key):
+                values.insert(key, source.atPoint3(key))
+            else:
+                values.insert(key, source.atPose3(key))
+        given: set[int] = set()
+        for _ in range(self.max_recovery_attempts):
+            diagnosis = self._diagnose(exc, values, new_handles, given, list(new_values.keys()))
+            if not diagnosis:
+                break
+            for key, reason in diagnosis:
+                given.add(key)
+                self._add_recovery_prior(key, values, reason)
+            try:
+                self._rebuild(values)
+            except RuntimeError as again:
+                if not _is_indeterminate(again):
+                    raise BackendError(
+                        f"iSAM2 rebuild failed at frame {self._last_frame()}: {_short(str(again))}"
+                    ) from again
+                exc = again
+                continue
+            return
+        raise BackendError(
+            f"frame {self._last_frame()}: could not recover from an indeterminate system after "
+            f"{len(given)} weak priors: {_short(str(exc))}"
+        ) from exc
+
+    def _diagnose(
+        self,
+        exc: RuntimeError,
+        values: gtsam.Values,
+        new_handles: list[int],
+        given: set[int],
+        new_keys: list[int],
+    ) -> list[tuple[int, str]]:
+        """Which variables get a weak prior, each with the reason for the log.
+
+        GTSAM names the variable it was eliminating, which is not always the culprit (it is
+        the first variable of the failing clique). A landmark is certainly unconstrained when
+        none of its iSAM2 factors' winning components uses it (all its Jacobian blocks are
+        zero; possible with ``linearize_in_python=False``): look for such landmarks among the
+        keys of the update's new factors and of the named variable's factors, then among all
+        landmarks. Otherwise the named variable gets the prior (a nearly indeterminate, poorly
+        conditioned system), or else the first new variable of the update.
+        """
+        message = _short(str(exc))
+        match = _NEAR_VARIABLE.search(str(exc))
+        named = int(match.group(1)) if match else None
+        if named is not None and not values.exists(named):
+            named = None
+        suspects: set[int] = set()
+        for h in new_handles:
+            entry = self._entries.get(h)
+            if entry is not None:
+                suspects.update(entry.isam_keys)
+        if named is not None:
+            for h in self._refs.get(named, ()):
+                suspects.update(self._entries[h].isam_keys)
+        for pool in (suspects, self._isam_count.keys()):
+            free = [
+                k
+                for k in sorted(pool)
+                if k not in given and _is_landmark(k) and not self._anchored(k, values)
+            ]
+            if free:
+                return [
+                    (k, f"no factor's winning component constrains {_key_name(k)} ({message})")
+                    for k in free
+                ]
+        if named is not None and named not in given:
+            return [(named, message)]
+        fallback = next((k for k in new_keys if k not in given and values.exists(k)), None)
+        return [] if fallback is None else [(fallback, message)]
+
+    def _anchored(self, key: int, values: gtsam.Values) -> bool:
+        """Does some iSAM2 factor of landmark ``key`` constrain it at ``values``?"""
+        j = gtsam.Symbol(key).index()
+        for h in self._refs.get(key, ()):
+            entry = self._entries[h]
+            if key not in entry.isam_keys:
+                continue
+            if entry.semantic is None or self.linearize_in_python:
+                return True  # a prior, or a linear factor of the winning component
+            state = entry.semantic.state
+            if state.components[state.winner(values)].landmark == j:
+                return True
+        return False
+
+    def _add_recovery_prior(self, key: int, values: gtsam.Values, reason: str) -> None:
+        sigma = self.recovery_prior_sigma
+        if _is_landmark(key):
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+            factor = gtsam.PriorFactorPoint3(key, values.atPoint3(key), noise)
+        else:
+            noise = gtsam.noiseModel.Isotropic.Sigma(6, sigma)
+            factor = gtsam.PriorFactorPose3(key, values.atPose3(key), noise)
+        self._register(_Entry((key,), "recovery", factor, (key,)))
+        self.recoveries += 1
+        self.recovery_events.append(RecoveryEvent(self._last_frame(), _key_name(key), reason))
+
+    def _estimate_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        est = self._current_estimate()
+        return gtsam.utilities.extractPose3(est), gtsam.utilities.extractPoint3(est)
+
+
+__all__ = ["Backend", "BackendError", "RecoveryEvent", "SemanticSpec"]
