@@ -29,7 +29,7 @@ from .base import DetectionInput, FrameContext, Hypotheses, one_hot
 class JCBBStrategy:
     gate_probability: float
     pose_inflation: float
-    max_nodes: int = 2000
+    max_nodes: int = 500
     name: str = "jcbb"
     soft_update: bool = False
     mixture_factor: bool = False
