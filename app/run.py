@@ -229,7 +229,7 @@ def summary_from_export(path: str | Path, dataset: Dataset) -> tuple[RunSummary,
         backend_ms=np.zeros(0),
         skipped_detections=int(getattr(dataset, "skipped_detections", 0)),
         backend_recoveries=0,
-        runtime_s=float("nan"),
+        runtime_s=0.0,  # an export has no timing; timing metrics come out empty
         config=data.get("config") or {},
     )
     return summary, config
