@@ -68,27 +68,58 @@ def execute(spec: RunSpec) -> RunResult:
         return RunResult(spec, {}, f"{type(exc).__name__}: {exc}", time.perf_counter() - t0)
 
 
+def result_json(r: RunResult) -> dict[str, Any]:
+    return {**asdict(r.spec), "metrics": r.metrics, "error": r.error, "wall_s": r.wall_s}
+
+
+def result_from_json(d: dict[str, Any]) -> RunResult:
+    spec = RunSpec(
+        d["dataset"],
+        d["strategy"],
+        int(d["seed"]),
+        tuple(tuple(x) for x in d.get("overrides", ())),
+        d.get("label", ""),
+    )
+    return RunResult(spec, d.get("metrics") or {}, d.get("error"), float(d.get("wall_s", 0.0)))
+
+
 def run_all(
     specs: Sequence[RunSpec],
     jobs: int = 1,
     progress: Callable[[int, int, RunResult], None] | None = None,
+    journal: Path | None = None,
 ) -> list[RunResult]:
-    """Execute every spec, in ``jobs`` local worker processes (1: in this process)."""
+    """Execute every spec, in ``jobs`` local worker processes (1: in this process).
+
+    With ``journal``, every finished run is appended to that JSON-lines file at once, and runs
+    already in it are not repeated: an interrupted suite resumes where it stopped.
+    """
     results: list[RunResult] = []
+    if journal is not None and journal.exists():
+        done = [result_from_json(json.loads(x)) for x in journal.read_text().splitlines() if x]
+        known = set(specs)
+        results = [r for r in done if r.spec in known and r.error is None]
+        have = {r.spec for r in results}
+        specs_todo = [s for s in specs if s not in have]
+    else:
+        specs_todo = list(specs)
+
+    def finished(r: RunResult) -> None:
+        results.append(r)
+        if journal is not None:
+            with journal.open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps(result_json(r)) + "\n")
+        if progress:
+            progress(len(results), len(specs), r)
+
     if jobs <= 1:
-        for i, spec in enumerate(specs):
-            r = execute(spec)
-            results.append(r)
-            if progress:
-                progress(i + 1, len(specs), r)
-        return results
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = {pool.submit(execute, s): s for s in specs}
-        for i, fut in enumerate(as_completed(futures)):
-            r = fut.result()
-            results.append(r)
-            if progress:
-                progress(i + 1, len(specs), r)
+        for spec in specs_todo:
+            finished(execute(spec))
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = [pool.submit(execute, s) for s in specs_todo]
+            for fut in as_completed(futures):
+                finished(fut.result())
     order = {s: k for k, s in enumerate(specs)}
     return sorted(results, key=lambda r: order[r.spec])
 
@@ -205,6 +236,7 @@ def main_comparison(
             flush=True,
         )
 
-    results = run_all(specs, jobs, progress)
+    out.mkdir(parents=True, exist_ok=True)
+    results = run_all(specs, jobs, progress, journal=out / "journal.jsonl")
     command = "bpda-slam " + " ".join(sys.argv[1:]) if sys.argv else "bpda-slam bench"
     return write_report(out, "Comparison of association strategies", command, seeds, results)
