@@ -12,18 +12,19 @@ proportional to the *whole* estimate on every call: the Python binding copies iS
 ``Values`` (all poses and landmarks) into a new Python object for each callback (measured:
 0.4 ms per call with 1,000 poses in iSAM2, 2 ms with 5,000, 13 ms with 20,000; a built-in
 factor costs microseconds). So by default (``linearize_in_python=True``) the back-end
-linearises each semantic factor itself, on its own (Python-owned) cached estimate, and gives
-iSAM2 the result as a ``gtsam.LinearContainerFactor`` (C++: iSAM2 moves its right-hand side
-with the variables, first order, without calling Python). The max-mixture rule "at every
-linearisation the cheapest component wins" is kept by re-linearising, at the start of every
-update, the semantic factors whose variables moved enough since their linearisation
-(:meth:`Backend._refresh_moved`; iSAM2 relinearises the odometry by its own threshold), and
-:meth:`Backend.finalize` re-linearises everything, so the exported estimate is the batch
-optimum (to 1e-7 in the tests). The linear factor involves only the winning component's keys
-(``[X(t), L(j)]``, or ``[L(j)]`` when decoupled): a landmark that wins nowhere is simply not in
-iSAM2 (it cannot make the system indeterminate) and keeps its last value until it wins
-somewhere. ``linearize_in_python=False`` puts the ``CustomFactor`` itself in iSAM2 (the
-reference behaviour, fine for small problems).
+linearises each semantic factor itself, on Python-owned copies of iSAM2's linearisation point,
+and gives iSAM2 the result as a ``gtsam.LinearContainerFactor`` (C++: iSAM2 moves its
+right-hand side with the variables, first order, without calling Python). The max-mixture
+rule "at every linearisation the cheapest component wins" is kept by re-linearising, in every
+update, the semantic factors of exactly the variables iSAM2 relinearises in it (read from its
+deltas before the update; :meth:`Backend._refresh_relinearized`), at iSAM2's new
+linearisation point: the same dynamics as a ``CustomFactor`` in iSAM2 (measured: the same
+number of relinearised variables per update). :meth:`Backend.finalize` re-linearises
+everything, so the exported estimate is the batch optimum (to 1e-7 in the tests). The linear
+factor involves only the winning component's keys (``[X(t), L(j)]``, or ``[L(j)]`` when
+decoupled): a landmark that wins nowhere is simply not in iSAM2 (it cannot make the system
+indeterminate) and keeps its last value until it wins somewhere. ``linearize_in_python=False``
+puts the ``CustomFactor`` itself in iSAM2 (the reference behaviour, fine for small problems).
 
 **Landmark bookkeeping.** A landmark's value lives in iSAM2 only while some submitted factor
 involves it; iSAM2 drops a variable together with its last factor, so a landmark that loses
@@ -40,9 +41,11 @@ current value) on the variables it diagnoses (:meth:`Backend._diagnose`) and reb
 from its registry of active factors, at the failed object's linearisation point (valid: it
 only moves by relinearisation with the previous, successful delta). Each prior is one
 ``RecoveryEvent`` and one count of ``recoveries``; the priors stay (they go with their
-landmark). A long open chain of poses is a real case: with GTSAM's default Cholesky
-factorisation an odometry-only chain of a few thousand poses is reported as "nearly
-indeterminate" (measured here: 5,000 poses in one batch, ~3,400 incrementally).
+landmark). A long open trajectory is a real case with GTSAM's default Cholesky
+factorisation: an odometry-only chain of 5,000 poses is reported "nearly indeterminate" in
+one batch (~3,400 incrementally), and a 2,000-frame corridor with landmarks needed 45
+recoveries from frame 754 on. iSAM2 with QR factorisation solved all of these without one,
+at the same speed here, so QR is this back-end's default (``factorization``).
 """
 
 from __future__ import annotations
@@ -64,8 +67,6 @@ from .types import Odometry
 _LANDMARK_CHR = ord("l")
 _CHR_SHIFT = 56  # gtsam.Symbol keys: the character in the top byte, the index below
 _INDEX_MASK = (1 << _CHR_SHIFT) - 1
-_LINEAR_SLACK = 100.0  # position moves (x threshold) the linear model absorbs, see _refresh_moved
-_CROSS_TOLERANCE = 10.0  # rotation x position moves (x threshold^2) it absorbs, ditto
 _INDETERMINATE = re.compile(r"indetermina(?:n)?te", re.IGNORECASE)
 _NEAR_VARIABLE = re.compile(r"near variable\s+(\d+)")
 
@@ -131,20 +132,15 @@ def _index(key: int) -> int:
     return key & _INDEX_MASK
 
 
-def _pose_row(pose: gtsam.Pose3) -> np.ndarray:
-    """``[R row-major (9), t (3)]``, the row layout of ``gtsam.utilities.extractPose3``."""
-    M = pose.matrix()
-    return np.concatenate((M[:3, :3].ravel(), M[:3, 3]))
-
-
 class Backend:
     """iSAM2 over poses, landmarks and max-mixture semantic factors (DESIGN.md §3).
 
     Takes plain arguments (:meth:`from_config` maps a ``BackendConfig``). The backend mode
     (coupled/decoupled/adaptive) is the caller's decision per factor:
     ``add_semantic_factor(..., decouple_pose=...)``. ``linearize_in_python`` chooses how
-    semantic factors reach iSAM2 (module docstring); ``factorization`` is iSAM2's
-    (``"QR"`` is slower but does not report long, well-posed pose chains as indeterminate).
+    semantic factors reach iSAM2 (module docstring); ``factorization`` is iSAM2's:
+    ``"QR"`` (default here) or GTSAM's default ``"CHOLESKY"``, which reports long,
+    well-posed pose chains as "nearly indeterminate" (module docstring).
 
     Typical use, once per frame: :meth:`add_pose`, :meth:`add_landmark` for births,
     :meth:`add_semantic_factor` per associated detection, :meth:`remove_landmark` for
@@ -166,7 +162,7 @@ class Backend:
         recovery_prior_sigma: float = 10.0,
         max_recovery_attempts: int = 10,
         linearize_in_python: bool = True,
-        factorization: str = "CHOLESKY",
+        factorization: str = "QR",
     ) -> None:
         self.null_sigma_scale = float(null_sigma_scale)
         self.null_weight_floor = float(null_weight_floor)
@@ -203,15 +199,9 @@ class Backend:
         self._landmark_hold: dict[int, np.ndarray] = {}  # values not (or no longer) in iSAM2
         self._dropped: set[int] = set()  # landmarks whose iSAM2 factor count reached zero
         self._removed_since_update: set[int] = set()
-        self._estimate: gtsam.Values | None = None  # cache of calculateEstimate() per update
-        # python linearisation: each variable's value when its semantic factors were last
-        # linearised (lin) and last checked for a change of winner (chk); pose rows by frame
-        # position in extractPose3's layout
-        self._lin_pose = np.zeros((0, 12))
-        self._chk_pose = np.zeros((0, 12))
-        self._lin_landmark: dict[int, np.ndarray] = {}
-        self._chk_landmark: dict[int, np.ndarray] = {}
-        self._n_submits = 0
+        self._estimate: gtsam.Values | None = None  # calculateEstimate() after the last update
+        self._delta: np.ndarray | None = None  # iSAM2's deltas after the last update
+        self._isam_updates = 0  # updates of the current iSAM2 object (its relinearize_skip)
 
         self.recoveries = 0
         self.recovery_events: list[RecoveryEvent] = []
@@ -431,7 +421,7 @@ class Backend:
         returns the milliseconds spent. Recovers from an indeterminate system (module
         docstring), recording the event."""
         t0 = time.perf_counter()
-        self._submit(refresh=self._n_submits % self.relinearize_skip == 0)
+        self._submit(refresh=True)
         ms = 1e3 * (time.perf_counter() - t0)
         self.update_ms.append(ms)
         return ms
@@ -442,11 +432,13 @@ class Backend:
         ``final_max_iterations`` (DESIGN.md §3); returns the iterations used. Pending changes
         are submitted first (not counted).
 
-        Each iteration is a full Gauss-Newton step: iSAM2 is rebuilt with every factor
-        linearised at the current estimate (each semantic factor choosing its winner there).
-        Plain ``isam.update()`` calls would stop short: iSAM2 never relinearises a variable
-        whose delta is below ``relinearize_threshold``, which leaves the estimate about
-        ``threshold**2`` away from the optimum. Costs one batch linearisation per iteration.
+        With python linearisation each iteration is a full Gauss-Newton step: iSAM2 is
+        rebuilt with every factor linearised at the current estimate (each semantic factor
+        choosing its winner there); this converges to the batch optimum (1e-7 in the tests)
+        for one batch linearisation per iteration. With ``CustomFactor`` semantic factors it
+        is plain ``isam.update()`` calls, which stop short: iSAM2 never relinearises a
+        variable whose delta is below ``relinearize_threshold``, leaving the estimate about
+        ``threshold**2`` (1e-4 at 0.01) from the optimum.
         """
         if self._pending or self._pending_remove or self._pose_pending:
             self.update()
@@ -454,7 +446,10 @@ class Backend:
             return 0
         prev = self._estimate_arrays()
         for it in range(1, self.final_max_iterations + 1):
-            self._relinearize_all()
+            if self.linearize_in_python:
+                self._relinearize_all()
+            else:  # a rebuild would call every CustomFactor, each call costing O(N) here
+                self._submit(refresh=False)
             cur = self._estimate_arrays()
             change = max(
                 (float(np.max(np.abs(a - b))) for a, b in zip(prev, cur, strict=True) if a.size),
@@ -605,83 +600,51 @@ class Backend:
             self._estimate = self._isam.calculateEstimate()
         return self._estimate
 
-    def _working_values(self, keys: Iterable[int]) -> gtsam.Values:
-        """The cached estimate, completed with the initial or held value of any of ``keys``
-        not in iSAM2 yet (the cache is discarded at the end of the update)."""
-        work = self._current_estimate()
+    def _working_values(self, base: gtsam.Values, keys: Iterable[int]) -> gtsam.Values:
+        """``base`` completed with the held value of any of ``keys`` not in it."""
         for key in keys:
-            if not work.exists(key):
-                if _is_landmark(key):
-                    work.insert(key, self._landmark_hold[_index(key)])
-                else:
-                    work.insert(key, self._pose_pending[_index(key)])
-        return work
+            if not base.exists(key):
+                base.insert(key, self._landmark_hold[_index(key)])
+        return base
 
-    def _refresh_moved(self) -> int:
-        """Python linearisation: withdraw the semantic factors that need linearising again, so
-        that they are linearised (max-mixture winner included) in this update.
+    def _relinearized_keys(self) -> set[int]:
+        """The variables iSAM2 relinearises in the coming update (python linearisation).
 
-        ``h = R_wb^T (l - t_wb)`` is linear in the landmark and the pose's translation: the
-        linear model is exact for those, only rotation bends it (through the cross term
-        ``skew(delta q) delta theta``). With ``thr = relinearize_threshold``, a pose's
-        semantic factors are re-linearised when, since their linearisation, its rotation
-        moved by more than ``thr`` (max abs change of a rotation-matrix entry), or rotation
-        times position change exceeds ``_CROSS_TOLERANCE * thr**2`` (the cross term; 1 mm at
-        0.01, the size of the second-order error iSAM2's own threshold leaves for a landmark
-        10 m away), or its position moved by more than ``_LINEAR_SLACK * thr``; a landmark's
-        when it moved by more than ``_LINEAR_SLACK * thr``. When a variable moved by more
-        than ``thr`` but less than that, only the winner of each of its factors is
-        re-evaluated, and a factor is re-linearised if its winner changed. :meth:`finalize`
-        re-linearises everything.
+        iSAM2 relinearises a variable when the max abs entry of its tangent delta reaches
+        ``relinearize_threshold``, on the updates ``relinearize_skip`` selects, moving its
+        linearisation point to the current estimate. The deltas of the last update
+        (``VectorValues.vector()``: key order, all ``L(j)`` with 3 entries, then all ``X(t)``
+        with 6) tell which, before the update.
         """
-        n_isam = len(self._frames) - len(self._pose_pending)
-        if n_isam == 0:
-            return 0
-        est = self._current_estimate()
+        if self._delta is None or (self._isam_updates + 1) % self.relinearize_skip:
+            return set()
+        n_poses = len(self._frames) - len(self._pose_pending)
+        ids = sorted(self._landmarks_in_isam)
+        m = len(ids)
+        vec = self._delta
+        if vec.size != 3 * m + 6 * n_poses:  # not the layout assumed: re-linearise nothing
+            return set()
         thr = self.relinearize_threshold
-        far = _LINEAR_SLACK * thr
-        relin: list[int] = []
-        check: list[int] = []
-        rows = gtsam.utilities.extractPose3(est)
-        lin, chk = self._lin_pose[:n_isam], self._chk_pose[:n_isam]
-        d_rot = np.max(np.abs(rows[:, :9] - lin[:, :9]), axis=1)
-        d_pos = np.max(np.abs(rows[:, 9:] - lin[:, 9:]), axis=1)
-        again = (d_rot > thr) | (d_rot * d_pos > _CROSS_TOLERANCE * thr * thr) | (d_pos > far)
-        looked = ~again & (np.max(np.abs(rows - chk), axis=1) > thr)
-        for i in np.flatnonzero(again):
-            lin[i] = chk[i] = rows[i]
-            relin.append(X(self._frames[int(i)]))
-        for i in np.flatnonzero(looked):
-            chk[i] = rows[i]
-            check.append(X(self._frames[int(i)]))
-        if self._landmarks_in_isam:
-            ids = sorted(self._landmarks_in_isam)  # the key order of extractPoint3's rows
-            pts = gtsam.utilities.extractPoint3(est)
-            lin_l = np.array([self._lin_landmark[j] for j in ids])
-            chk_l = np.array([self._chk_landmark[j] for j in ids])
-            again_l = np.max(np.abs(pts - lin_l), axis=1) > far
-            looked_l = ~again_l & (np.max(np.abs(pts - chk_l), axis=1) > thr)
-            for i in np.flatnonzero(again_l):
-                j = ids[int(i)]
-                self._lin_landmark[j] = self._chk_landmark[j] = pts[i]
-                relin.append(L(j))
-            for i in np.flatnonzero(looked_l):
-                j = ids[int(i)]
-                self._chk_landmark[j] = pts[i]
-                check.append(L(j))
+        keys = {
+            L(ids[int(i)])
+            for i in np.flatnonzero(
+                np.abs(vec[: 3 * m]).reshape(m, 3).max(axis=1, initial=0.0) >= thr
+            )
+        }
+        poses = np.abs(vec[3 * m :]).reshape(n_poses, 6).max(axis=1, initial=0.0) >= thr
+        keys.update(X(self._frames[int(i)]) for i in np.flatnonzero(poses))
+        return keys
+
+    def _refresh_relinearized(self, relinearized: set[int]) -> int:
+        """Withdraw the semantic factors of the variables iSAM2 relinearises in this update,
+        so that they are linearised again, max-mixture winner included, at the same new
+        point (DESIGN.md §3 "at every linearisation"): the dynamics of a ``CustomFactor``
+        inside iSAM2. (Re-linearising at the estimate whenever a variable moved, or a looser
+        rule for translations, whose model is linear, made the estimate oscillate.)"""
         entries = self._entries
         handles: set[int] = set()
-        for key in relin:
+        for key in relinearized:
             handles.update(h for h in self._refs.get(key, ()) if entries[h].semantic is not None)
-        looked_at: set[int] = set()
-        for key in check:
-            looked_at.update(h for h in self._refs.get(key, ()) if entries[h].semantic is not None)
-        for h in looked_at - handles:
-            entry = entries[h]
-            if entry.factor is not None:
-                state = entry.semantic.state
-                if state.winner(self._working_values(entry.keys)) != entry.winner:
-                    handles.add(h)
         for h in handles:
             entry = entries[h]
             if entry.factor is not None:
@@ -689,76 +652,98 @@ class Backend:
                 self._pending[h] = None
         return len(handles)
 
-    def _linearize_pending(self) -> None:
-        for h in self._pending:
-            entry = self._entries[h]
-            if entry.factor is None:
-                lin = entry.semantic.state.linearize(self._working_values(entry.keys))
-                entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
-                self._count(lin.keys, +1)
+    def _linearize_pending(self, relinearized: set[int]) -> None:
+        """Linearise the pending semantic factors where iSAM2 will linearise in this update:
+        the estimate for relinearised variables, iSAM2's point for the others, the initial or
+        held value for variables entering iSAM2 now. One small ``Values`` per update."""
+        todo = [e for e in map(self._entries.__getitem__, self._pending) if e.factor is None]
+        if not todo:
+            return
+        theta = self._isam.getLinearizationPoint()  # a reference into iSAM2: read only
+        isam = self._isam
+        values = gtsam.Values()
+        for entry in todo:
+            for key in entry.keys:
+                if values.exists(key):
+                    continue
+                j = _index(key)
+                if _is_landmark(key):
+                    held = self._landmark_hold.get(j)
+                    if held is not None:
+                        values.insert(key, held)
+                    elif key in relinearized:
+                        values.insert(key, isam.calculateEstimatePoint3(key))
+                    else:
+                        values.insert(key, theta.atPoint3(key))
+                else:
+                    pending = self._pose_pending.get(j)
+                    if pending is not None:
+                        values.insert(key, pending)
+                    elif key in relinearized:
+                        values.insert(key, isam.calculateEstimatePose3(key))
+                    else:
+                        values.insert(key, theta.atPose3(key))
+        for entry in todo:
+            lin = entry.semantic.state.linearize(values)
+            entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
+            self._count(lin.keys, +1)
 
     def _submit(self, refresh: bool) -> int:
         """One iSAM2 update with the pending changes, recovering if it is indeterminate;
         returns how many semantic factors were re-linearised."""
-        refreshed = self._refresh_moved() if refresh and self.linearize_in_python else 0
-        self._linearize_pending()
+        relinearized: set[int] = set()
+        if refresh and self.linearize_in_python:
+            relinearized = self._relinearized_keys()
+        refreshed = self._refresh_relinearized(relinearized)
+        self._linearize_pending(relinearized)
         counts = self._isam_count
         # landmarks whose last iSAM2 factor goes in this update: iSAM2 drops them; keep value
         leaving = [j for j in self._dropped if j in self._landmarks_in_isam and L(j) not in counts]
         for j in leaving:
             if j in self._landmarks_known:
-                self._landmark_hold[j] = self._current_estimate().atPoint3(L(j))
+                self._landmark_hold[j] = self._isam.calculateEstimatePoint3(L(j))
         self._dropped.clear()
-        entering = [j for j in self._landmark_hold if L(j) in counts]
+        entering = [j for j in self._landmark_hold if L(j) in counts and j not in leaving]
         new_values = gtsam.Values()
         for j in entering:
-            if j not in leaving:
-                new_values.insert(L(j), self._landmark_hold[j])
+            new_values.insert(L(j), self._landmark_hold[j])
         for frame, pose in self._pose_pending.items():
             new_values.insert(X(frame), pose)
         handles = list(self._pending)
         graph = gtsam.NonlinearFactorGraph()
         for h in handles:
             graph.add(self._entries[h].factor)
+        self._estimate = self._delta = None
         try:
+            self._isam_updates += 1
             result = self._isam.update(graph, new_values, self._pending_remove)
+            indices = list(result.getNewFactorsIndices())
+            self._solve_delta()
         except RuntimeError as exc:
-            self._estimate = None  # completed with new values: not an estimate any more
             if not _is_indeterminate(exc):
                 raise BackendError(
                     f"iSAM2 update failed at frame {self._last_frame()}: {_short(str(exc))}"
                 ) from exc
             self._recover(exc, new_values, handles)
         else:
-            for h, index in zip(handles, result.getNewFactorsIndices(), strict=True):
+            for h, index in zip(handles, indices, strict=True):
                 self._entries[h].index = int(index)
         # commit the bookkeeping of this update
-        for j in leaving:
-            self._landmarks_in_isam.discard(j)
-            self._lin_landmark.pop(j, None)
-            self._chk_landmark.pop(j, None)
+        self._landmarks_in_isam.difference_update(leaving)
         for j in entering:
-            if j not in leaving:
-                self._lin_landmark[j] = self._chk_landmark[j] = self._landmark_hold.pop(j)
-                self._landmarks_in_isam.add(j)
-        if self._pose_pending:
-            n_old = len(self._frames) - len(self._pose_pending)
-            if len(self._lin_pose) < len(self._frames):  # grow by doubling
-                size = max(2 * len(self._lin_pose), len(self._frames), 64)
-                for name in ("_lin_pose", "_chk_pose"):
-                    grown = np.zeros((size, 12))
-                    grown[:n_old] = getattr(self, name)[:n_old]
-                    setattr(self, name, grown)
-            for i, p in enumerate(self._pose_pending.values(), start=n_old):
-                self._lin_pose[i] = self._chk_pose[i] = _pose_row(p)
+            del self._landmark_hold[j]
+            self._landmarks_in_isam.add(j)
         self._pending.clear()
         self._pending_remove = []
         self._pose_pending.clear()
         self._removed_since_update.clear()
-        self._estimate = None
-        self._n_submits += 1
         self.relinearized.append(refreshed)
         return refreshed
+
+    def _solve_delta(self) -> None:
+        """Back-substitute now (with QR, iSAM2 reports an indeterminate system here, not in
+        ``update``) and keep the deltas for the next relinearisation check."""
+        self._delta = self._isam.getDelta().vector()
 
     def _last_frame(self) -> int:
         return self._frames[-1] if self._frames else -1
@@ -771,7 +756,7 @@ class Backend:
         if self.linearize_in_python:
             for entry in self._entries.values():
                 if entry.semantic is not None:
-                    lin = entry.semantic.state.linearize(self._working_values(entry.keys))
+                    lin = entry.semantic.state.linearize(self._working_values(est, entry.keys))
                     entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
                     n_semantic += 1
         self._isam_count = {}
@@ -794,10 +779,6 @@ class Backend:
         for j in in_isam - self._landmarks_in_isam:
             self._landmark_hold.pop(j, None)
         self._landmarks_in_isam = in_isam
-        rows = gtsam.utilities.extractPose3(est)
-        self._lin_pose[: len(rows)] = self._chk_pose[: len(rows)] = rows
-        self._lin_landmark = {j: values.atPoint3(L(j)) for j in in_isam}
-        self._chk_landmark = dict(self._lin_landmark)
         try:
             self._rebuild(values)
         except RuntimeError as exc:
@@ -806,7 +787,6 @@ class Backend:
                     f"iSAM2 rebuild failed after frame {self._last_frame()}: {_short(str(exc))}"
                 ) from exc
             self._recover(exc, values, [])
-        self._estimate = None
         self.relinearized.append(n_semantic)
 
     def _rebuild(self, values: gtsam.Values) -> None:
@@ -816,8 +796,12 @@ class Backend:
         graph = gtsam.NonlinearFactorGraph()
         for h in handles:
             graph.add(self._entries[h].factor)
+        self._isam_updates = 1
+        self._estimate = self._delta = None
         result = self._isam.update(graph, values)
-        for h, index in zip(handles, result.getNewFactorsIndices(), strict=True):
+        indices = list(result.getNewFactorsIndices())
+        self._solve_delta()
+        for h, index in zip(handles, indices, strict=True):
             self._entries[h].index = int(index)
 
     def _recover(self, exc: RuntimeError, new_values: gtsam.Values, new_handles: list[int]) -> None:

@@ -22,6 +22,12 @@ row has zero Jacobian, and the blocks of landmarks that are not in the winning c
 zero. With ``decouple_pose`` the pose block is zero too (the residual still uses the pose), so
 the factor refines landmarks without pulling the trajectory (DESIGN.md §3 "Decoupled back-end").
 
+Two ways to hand it to GTSAM: :meth:`MaxMixtureFactor.to_gtsam` builds the
+``gtsam.CustomFactor`` (the reference; also what batch solvers get), and
+:meth:`MaxMixtureFactor.linearize` linearises it in Python at given values into a
+``gtsam.LinearContainerFactor`` over the winner's keys only (what the back-end gives iSAM2 by
+default, see :mod:`.backend` for why). Both produce the same Jacobian factor.
+
 Choices written down here (DESIGN.md is silent on them):
 - a component with zero or negative weight is an error, not an infinitely expensive component;
 - on a tie the earlier component wins (the dominant landmark is listed first);

@@ -343,13 +343,18 @@ def _add_losing_alternative(backend: Backend, problem: Problem, t: int):
     return j, z
 
 
-def test_zero_jacobian_landmark_recovers_with_custom_factors_in_isam2() -> None:
+@pytest.mark.parametrize("factorization", ["QR", "CHOLESKY"])
+def test_zero_jacobian_landmark_recovers_with_custom_factors_in_isam2(factorization: str) -> None:
     """With the CustomFactor itself in iSAM2, a landmark whose only factor never lets it win
-    has an all-zero Jacobian: GTSAM raises 'Indeterminate linear system ... near variable'.
-    The back-end adds a weak prior on it, rebuilds iSAM2 (the failed object has lost part of
-    its Bayes tree and holds factors at slots it never reported) and carries on."""
+    has an all-zero Jacobian: GTSAM raises 'Indeterminate linear system ... near variable'
+    (with QR, the default, from the back-substitution after the update; with Cholesky from
+    the update itself). The back-end adds a weak prior on it, rebuilds iSAM2 (the failed
+    object has lost part of its Bayes tree, or holds factors at slots it never reported) and
+    carries on."""
     problem = square_problem(seed=6)
-    backend = Backend(recovery_prior_sigma=10.0, linearize_in_python=False)
+    backend = Backend(
+        recovery_prior_sigma=10.0, linearize_in_python=False, factorization=factorization
+    )
     n = len(problem.T_gt)
     half = n // 2
     feed(backend, problem, range(half))
@@ -382,8 +387,10 @@ def test_zero_jacobian_landmark_recovers_with_custom_factors_in_isam2() -> None:
     backend.finalize()
     assert backend.recoveries == 1
     # equal to the batch solution of the problem plus the extra detection, now without 20
+    # (to iSAM2's relinearisation tolerance: with CustomFactors, finalize only iterates
+    # isam.update(), which leaves O(threshold^2))
     comps = semantic_components([(j_bad, 0.9)], R_DET, 0.1, 30.0, 0.01)
-    assert_matches(backend, batch_lm(problem, extra=[(t_bad, z_bad, comps)]), atol=1e-5)
+    assert_matches(backend, batch_lm(problem, extra=[(t_bad, z_bad, comps)]), atol=3e-4)
 
 
 def test_python_linearization_keeps_a_losing_landmark_out_of_isam2() -> None:
@@ -404,10 +411,11 @@ def test_python_linearization_keeps_a_losing_landmark_out_of_isam2() -> None:
 
 def test_nearly_indeterminate_update_recovers_and_run_continues() -> None:
     """A detection without depth (10 km standard deviation along the ray, 1 cm across) is a
-    landmark's only factor: GTSAM reports the system as nearly indeterminate. The back-end
-    puts a weak prior on the landmark, rebuilds iSAM2 and the run goes on."""
+    landmark's only factor: iSAM2 with Cholesky factorisation reports the system as nearly
+    indeterminate (QR, the default, solves it). The back-end puts a weak prior on the
+    landmark, rebuilds iSAM2 and the run goes on."""
     problem = square_problem(seed=9)
-    backend = Backend(recovery_prior_sigma=10.0)
+    backend = Backend(recovery_prior_sigma=10.0, factorization="CHOLESKY")
     n = len(problem.T_gt)
     feed(backend, problem, range(4))
     p30 = np.array([1.0, 1.0, 1.0])
@@ -520,8 +528,8 @@ def test_from_config_uses_the_section() -> None:
 def test_winner_switches_online_when_the_estimate_moves_away(python: bool) -> None:
     """Max-mixture: a detection that fits the landmark's first guess (its dominant component
     wins there) goes to its null component once the other detections have moved the
-    landmark away, within the next update (python linearisation: its winner is re-checked
-    when the landmark moves; CustomFactor: iSAM2 relinearises the landmark).
+    landmark away, within two updates (CustomFactor: iSAM2 relinearises the landmark;
+    python linearisation: the factor is re-linearised once iSAM2's point for it moved).
 
     Numbers (sigma 5 cm): the good detections (weight 0.99, null floor 0.01) switch to null
     beyond 5.44 sigma, the odd one (weight 0.3, null 0.7) beyond 4.32 sigma. The first guess
@@ -544,8 +552,11 @@ def test_winner_switches_online_when_the_estimate_moves_away(python: bool) -> No
     est = backend.isam.calculateEstimate()
     np.testing.assert_allclose(est.atPoint3(L(1)), truth + np.array([0.25 / 11, 0, 0]), atol=1e-4)
     assert state.winner(est) == 1  # null, at the new estimate
-    backend.add_pose(10, np.eye(4), odo)
-    backend.update()
+    # CustomFactor: iSAM2 relinearises the landmark (and re-picks the winner) in the next
+    # update; python linearisation follows iSAM2's new linearisation point one update later
+    for t in (10, 11):
+        backend.add_pose(t, np.eye(4), odo)
+        backend.update()
     if python:
         assert backend.relinearized[-1] >= 1
         assert backend._entries[h_odd].winner == 1  # iSAM2 now holds the null component
@@ -553,10 +564,31 @@ def test_winner_switches_online_when_the_estimate_moves_away(python: bool) -> No
     np.testing.assert_allclose(backend.landmark(1), truth, atol=1e-3)
 
 
-def test_qr_factorization_gives_the_same_solution() -> None:
+def test_cholesky_factorization_gives_the_same_solution() -> None:
     problem = square_problem(seed=10)
-    chol = run_backend(problem, Backend())
-    qr = run_backend(problem, Backend(factorization="QR"))
+    chol = run_backend(problem, Backend(factorization="CHOLESKY"))
+    qr = run_backend(problem, Backend())  # QR
     assert max_deviation(chol, qr) < 1e-6
     with pytest.raises(BackendError, match="factorization"):
         Backend(factorization="LU")
+
+
+def test_python_linearization_tracks_custom_factors_in_isam2_online() -> None:
+    """Python linearisation re-linearises exactly the factors of the variables iSAM2
+    relinearises, at iSAM2's point: the online estimates equal those of CustomFactors
+    evaluated by iSAM2 itself, frame by frame. (Landmarks out of view can differ by up to
+    iSAM2's wildfire threshold, 1e-3: iSAM2 stops propagating small changes of the
+    solution, and which cliques an update touches differs between the two.)"""
+    problem = square_problem(seed=11)
+    py, cf = Backend(), Backend(linearize_in_python=False)
+    worst_pose = worst_landmark = 0.0
+    for t in range(len(problem.T_gt)):
+        for backend in (py, cf):
+            feed(backend, problem, range(t, t + 1))
+        worst_pose = max(worst_pose, float(np.abs(py.pose(t) - cf.pose(t)).max()))
+        ids = py.landmark_ids()
+        diff = np.abs(py.landmarks(ids) - cf.landmarks(ids)).max()
+        worst_landmark = max(worst_landmark, float(diff))
+    assert sum(py.relinearized) > 0  # relinearisation happened along the way
+    assert worst_pose < 1e-6
+    assert worst_landmark < 1e-3

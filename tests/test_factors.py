@@ -279,3 +279,27 @@ def test_repeated_landmark_components_share_one_key() -> None:
     state = MaxMixtureFactor(2, np.ones(3), comps)
     assert state.keys == [X(2), L(5), L(6)]
     assert state.landmarks == (5, 6)
+
+
+@pytest.mark.parametrize("winner", [0, 1, 2])
+@pytest.mark.parametrize("decouple", [False, True])
+def test_python_linearization_equals_the_custom_factor(winner: int, decouple: bool) -> None:
+    """``linearize`` (the winner's keys only, wrapped for iSAM2) gives the Jacobian factor the
+    CustomFactor gives, without the all-zero blocks."""
+    pose, points, z, comps = _mode_setup(winner)
+    factor, state = max_mixture_factor(3, z, comps, decouple_pose=decouple)
+    values = _values(pose, points)
+    lin = state.linearize(values)
+    j_win = comps[winner].landmark
+    assert lin.winner == winner
+    assert lin.keys == ((L(j_win),) if decouple else (X(3), L(j_win)))
+    assert list(lin.factor.keys()) == list(lin.keys)
+    A_cf, b_cf = factor.linearize(values).jacobian()
+    A_py, b_py = lin.factor.linearize(values).jacobian()
+    np.testing.assert_allclose(b_py, b_cf, atol=1e-12)
+    blocks = dict(zip(state.keys, np.split(A_cf, [6, 9], axis=1), strict=True))
+    expected = np.hstack([blocks[k] for k in lin.keys])
+    np.testing.assert_allclose(A_py, expected, atol=1e-12)
+    for k in set(state.keys) - set(lin.keys):
+        assert np.all(blocks[k] == 0.0)
+    assert lin.factor.error(values) == pytest.approx(factor.error(values), rel=1e-12)
