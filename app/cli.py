@@ -318,18 +318,50 @@ def bench_cmd(
     typer.echo(f"wrote {path}")
 
 
+@app.command("view")
+def view_cmd(
+    log: Annotated[Path, typer.Argument(help="run log .mcap (bpda-slam run ... --log)")],
+    host: Annotated[str, typer.Option(help="address to bind")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="port (the next free one if taken)")] = 8080,
+) -> None:
+    """Open a run log in the browser viewer (prints the URL)."""
+    from bpda_slam.viewer.app import serve_log
+
+    try:
+        serve_log(log, host=host, port=port)
+    except ValueError as exc:
+        _fail(str(exc))
+
+
 @app.command("demo")
 def demo_cmd(
     dataset: Annotated[str, typer.Option(help="data set to run")] = "sim:office",
+    host: Annotated[str, typer.Option(help="address to bind")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="port (the next free one if taken)")] = 8080,
+    no_view: Annotated[
+        bool, typer.Option("--no-view", help="headless: print metrics only")
+    ] = False,
 ) -> None:
-    """The main job on the built-in default: simulate the default world, run BPDA-GMM, print
-    the metrics."""
-    from bpda_slam.app.run import build_config, run
-    from bpda_slam.app.sinks import ProgressSink
+    """The main job on the built-in default: simulate the default world, run BPDA-GMM live in
+    the browser viewer (URL printed), then leave the finished run open for scrubbing."""
+    if no_view:
+        from bpda_slam.app.run import build_config, run
+        from bpda_slam.app.sinks import ProgressSink
 
-    cfg = build_config()
-    outcome = run(dataset, cfg, [ProgressSink(f"bpda-gmm on {dataset}")])
-    print_metrics(outcome.metrics, f"bpda-gmm on {dataset}")
+        outcome = run(dataset, build_config(), [ProgressSink(f"bpda-gmm on {dataset}")])
+        print_metrics(outcome.metrics, f"bpda-gmm on {dataset}")
+        return
+    from bpda_slam.viewer.app import serve_demo
+
+    handle = serve_demo(dataset, host=host, port=port, block=False)
+    try:
+        handle.wait_finished()
+        if handle.model.metrics:
+            print_metrics(handle.model.metrics, f"bpda-gmm on {dataset}")
+        typer.echo(f"run finished; still serving {handle.url} (Ctrl+C to stop)")
+        handle.wait()
+    except KeyboardInterrupt:
+        handle.stop()
 
 
 def main() -> None:

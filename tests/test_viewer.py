@@ -1,0 +1,589 @@
+"""Tests of the browser viewer (docs/viewer.md) without a browser.
+
+Unit tests cover the run models (live and log agree), the newest-wins render worker, the
+inspector's content and verdicts, the scene's geometry helpers and the re-run toggles.
+Protocol-level tests drive a real viser server with :class:`ProtocolClient`, a headless
+websocket client that sends what a browser sends: scrubbing, clicks on detections and
+landmarks, list picks, toggles that re-run the estimator in a worker process, two clients at
+once, and the live demo.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bpda_slam.core.config import Config
+from bpda_slam.core.estimator import Estimator
+from bpda_slam.core.pipeline import run_pipeline
+from bpda_slam.core.types import (
+    AssociationRecord,
+    Candidate,
+    Decision,
+    LandmarkState,
+    LandmarkStatus,
+)
+from bpda_slam.datasets.registry import open_dataset
+from bpda_slam.datasets.runlog import RunLogWriter
+from bpda_slam.viewer.app import ViewerHandle, serve_demo, serve_log
+from bpda_slam.viewer.evaluation import compute_run_metrics
+from bpda_slam.viewer.inspector import association_html, judge, landmark_html
+from bpda_slam.viewer.model import (
+    DEFAULT_POSITION_TOLERANCE,
+    DeltaEncoder,
+    LiveRun,
+    LogRun,
+    RunIndex,
+    ViewerError,
+)
+from bpda_slam.viewer.rerun import Toggles, config_key
+from bpda_slam.viewer.scene import decision_kind, ellipsoids, legend_html, wxyz_from_matrix, wxyz_of
+from bpda_slam.viewer.testing import ProtocolClient, scrub_timings
+from bpda_slam.viewer.timeline import PlayClock, RenderWorker, next_event, slider_marks
+
+SPEC = "sim:aliased?frames=80&spacing=0.5"
+"""Rows of identical objects close together: ambiguous (tempered) decisions and false
+positives in a small, quick run."""
+
+
+class Recorder:
+    """A sink that keeps the estimator's exact per-step trajectory (positions)."""
+
+    def __init__(self) -> None:
+        self.positions: dict[int, np.ndarray] = {}
+        self._cur = np.zeros((0, 3))
+
+    def on_start(self, dataset: Any, config: dict) -> None:
+        pass
+
+    def on_step(self, r: Any) -> None:
+        n = max(len(self._cur), r.frame + 1)
+        cur = np.full((n, 3), np.nan)
+        cur[: len(self._cur)] = self._cur
+        cur[r.changed_frames] = r.changed_poses[:, :3, 3]
+        self._cur = cur
+        self.positions[r.frame] = cur.copy()
+
+    def on_finish(self, summary: Any) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """One small run, written as a run log and fed live at the same time."""
+    path = tmp_path_factory.mktemp("viewer") / "aliased.mcap"
+    ds = open_dataset(SPEC)
+    cfg = Config()
+    live = LiveRun("live")
+    rec = Recorder()
+    writer = RunLogWriter(path)
+    summary = run_pipeline(ds, Estimator(cfg, ds.class_names, ds.sensor), [writer, live, rec])
+    writer.close()
+    return {"path": path, "dataset": ds, "live": live, "recorder": rec, "summary": summary}
+
+
+@pytest.fixture(scope="module")
+def log_model(run: dict[str, Any]) -> LogRun:
+    model = LogRun(run["path"])
+    assert model.wait_indexed(60)
+    yield model
+    model.close()
+
+
+@pytest.fixture()
+def viewer(run: dict[str, Any]) -> ViewerHandle:
+    handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=False)
+    yield handle
+    handle.stop()
+
+
+def _session(handle: ViewerHandle, n: int = 1) -> Any:
+    s = handle.app.wait_for_clients(n)[-1]
+    assert s.worker.idle(30)
+    return s
+
+
+# ----------------------------------------------------------------------------- models
+
+
+def test_live_and_log_models_agree(run: dict[str, Any], log_model: LogRun) -> None:
+    live: LiveRun = run["live"]
+    assert live.finished and live.num_frames() == log_model.num_frames() == 80
+    exact = run["recorder"].positions
+    for t in (0, 1, 31, 32, 33, 64, 79):
+        a, b = live.frame_view(t), log_model.frame_view(t)
+        np.testing.assert_array_equal(a.trajectory_frames, b.trajectory_frames)
+        np.testing.assert_array_equal(a.trajectory_frames, np.arange(t + 1))
+        # the live model keeps every position within its tolerance of the estimator's
+        err = np.abs(a.trajectory_positions - exact[t][: t + 1]).max()
+        assert err <= DEFAULT_POSITION_TOLERANCE + 1e-12
+        assert np.abs(a.trajectory_positions - b.trajectory_positions).max() < 5e-3
+        np.testing.assert_allclose(a.T_world_body, b.T_world_body, atol=1e-6)
+        assert set(a.landmarks) == set(b.landmarks)
+        for j, st_a in a.landmarks.items():
+            st_b = b.landmarks[j]
+            assert st_a.status is st_b.status
+            np.testing.assert_allclose(st_a.mean, st_b.mean, atol=1e-6)
+        assert [(r.index, r.landmark, r.decision) for r in a.associations] == [
+            (r.index, r.landmark, r.decision) for r in b.associations
+        ]
+    assert live.ambiguous_frames() == log_model.ambiguous_frames()
+    assert len(live.ambiguous_frames()) > 0
+    assert len(live.index.ambiguous) == len(log_model.index.ambiguous)
+    s_live, s_log = live.series(), log_model.series()
+    np.testing.assert_allclose(s_live.position_error, s_log.position_error, atol=1e-6)
+    np.testing.assert_allclose(s_live.entropy_max, s_log.entropy_max, equal_nan=True)
+    assert s_live.confirmed[-1] == s_log.confirmed[-1]
+    assert s_live.gt_total == s_log.gt_total == 48
+
+
+def test_model_rejects_out_of_range_frames(log_model: LogRun) -> None:
+    with pytest.raises(ViewerError, match="outside"):
+        log_model.frame_view(log_model.total_frames)
+    with pytest.raises(ViewerError):
+        LiveRun("empty").frame_view(0)
+
+
+def test_delta_encoder_keeps_moves_beyond_tolerance() -> None:
+    from bpda_slam.core.types import StepResult, Timings
+
+    enc = DeltaEncoder(position_tolerance=0.01)
+
+    def step(t: int, moved: dict[int, float]) -> Any:
+        frames = np.array(sorted(moved), dtype=np.int64)
+        poses = np.tile(np.eye(4), (len(frames), 1, 1))
+        poses[:, 0, 3] = [moved[f] for f in frames]
+        return StepResult(t, float(t), poses[-1], (), (), (), frames, poses, Timings(1, 1))
+
+    d0 = enc.encode(step(0, {0: 0.0}))
+    assert d0.moved_frames.tolist() == [0]
+    d1 = enc.encode(step(1, {0: 0.005, 1: 1.0}))  # frame 0 moved less than the tolerance
+    assert d1.moved_frames.tolist() == [1]
+    d2 = enc.encode(step(2, {0: 0.02, 1: 1.0, 2: 2.0}))  # 0.02 from the kept 0.0
+    assert d2.moved_frames.tolist() == [0, 2]
+
+
+def _record(
+    frame: int,
+    index: int,
+    decision: Decision,
+    landmark: int | None,
+    cands: list[tuple[int | None, float]],
+    gt: int | None,
+    has_gt: bool = True,
+    ambiguous: bool = False,
+) -> AssociationRecord:
+    c = tuple(
+        Candidate(j, 1.0 if j is not None else float("nan"), 0.5, -1.0, -0.5, w, w)
+        for j, w in cands
+    )
+    return AssociationRecord(
+        frame,
+        index,
+        decision,
+        landmark,
+        c,
+        0.7 if ambiguous else 0.1,
+        ambiguous,
+        ambiguous,
+        2.0 if ambiguous else 1.0,
+        np.zeros(3),
+        gt,
+        has_gt,
+    )
+
+
+def _state(j: int, created: int = 0) -> LandmarkState:
+    return LandmarkState(
+        j,
+        np.zeros(3),
+        np.eye(3) * 0.01,
+        np.array([3.0, 1.0]),
+        3.0,
+        LandmarkStatus.CONFIRMED,
+        created,
+        created,
+    )
+
+
+def test_run_index_and_verdicts() -> None:
+    idx = RunIndex(min_weight=0.05, soft=True)
+    idx.add_frame(
+        0,
+        [
+            _record(0, 0, Decision.NEW, 1, [(None, 1.0)], gt=7),
+            _record(0, 1, Decision.NEW, 2, [(None, 1.0)], gt=None),
+        ],
+    )
+    idx.add_frame(
+        1,
+        [
+            _record(
+                1,
+                0,
+                Decision.EXISTING,
+                1,
+                [(1, 0.9), (2, 0.08), (None, 0.02)],
+                gt=7,
+                ambiguous=True,
+            )
+        ],
+    )
+    assert [c.frame for c in idx.contributions[1]] == [0, 1]
+    assert [c.dominant for c in idx.contributions[2]] == [True, False]  # soft contribution
+    assert idx.identity(1) == (7, 1.0)
+    assert idx.identity(2) == (None, 1.0)
+    assert len(idx.ambiguous) == 1 and idx.gt_seen == [1, 1]
+    with pytest.raises(ViewerError):
+        idx.add_frame(5, [])
+    lms = {1: _state(1), 2: _state(2)}
+    ok = judge(_record(1, 0, Decision.EXISTING, 1, [(1, 1.0), (None, 0.0)], gt=7), idx, lms)
+    assert ok.ok is True and "object 7" in ok.text
+    wrong = judge(_record(2, 0, Decision.EXISTING, 1, [(1, 1.0), (None, 0.0)], gt=9), idx, lms)
+    assert wrong.ok is False
+    fp = judge(_record(2, 1, Decision.EXISTING, 1, [(1, 1.0), (None, 0.0)], gt=None), idx, lms)
+    assert fp.ok is False and "false positive" in fp.text
+    dup = judge(
+        _record(3, 0, Decision.NEW, 3, [(None, 1.0)], gt=7), idx, {**lms, 3: _state(3, created=3)}
+    )
+    assert dup.ok is False and "duplicate" in dup.text
+    first = judge(_record(3, 0, Decision.NEW, 3, [(None, 1.0)], gt=11), idx, lms)
+    assert first.ok is True
+    assert (
+        judge(_record(3, 0, Decision.NEW, 3, [(None, 1.0)], gt=None, has_gt=False), idx, lms).ok
+        is None
+    )
+    hard = RunIndex(soft=False)
+    hard.add_frame(0, [_record(0, 0, Decision.EXISTING, 1, [(1, 0.9), (2, 0.1)], gt=7)])
+    assert 2 not in hard.contributions
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def test_render_worker_draws_only_the_newest_frame() -> None:
+    drawn: list[int] = []
+    gate = threading.Event()
+
+    def draw(t: int) -> None:
+        gate.wait(1.0)
+        drawn.append(t)
+
+    w = RenderWorker(draw, idle_s=0.05)
+    try:
+        for t in range(500):
+            w.request(t)
+        gate.set()
+        assert w.idle(5)
+        assert drawn[-1] == 499
+        assert len(drawn) <= 3  # a burst costs one or two draws, never one per request
+        errors: list[BaseException] = []
+        w2 = RenderWorker(lambda t: 1 / 0, on_error=errors.append)
+        w2.request(1)
+        assert w2.idle(5) and isinstance(errors[0], ZeroDivisionError)
+        w2.stop()
+    finally:
+        w.stop()
+
+
+def test_play_clock_and_marks() -> None:
+    clock = PlayClock(fps=50)
+    assert clock.due() == 0 and clock.wait() is None
+    clock.start()
+    time.sleep(0.1)
+    assert 3 <= clock.due() <= 7
+    marks = slider_marks(1000, list(range(0, 1000, 2)), max_marks=100)
+    assert marks[0] == (0, "0") and marks[-1] == (999, "999")
+    assert len(marks) <= 102
+    assert next_event([3, 10, 20], 10, forward=True) == 20
+    assert next_event([3, 10, 20], 10, forward=False) == 3
+    assert next_event([3, 10, 20], 20, forward=True) is None
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+    st.lists(st.floats(0.01, 2), min_size=3, max_size=3),
+)
+def test_ellipsoids_reproduce_the_covariance(angles: list[float], sig: list[float]) -> None:
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("xyz", angles).as_matrix()
+    cov = R @ np.diag(np.square(sig)) @ R.T
+    wxyz, axes = ellipsoids(cov[None], sigma=3.0)
+    q = wxyz[0]
+    Rq = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    rebuilt = Rq @ np.diag(np.square(axes[0] / 3.0)) @ Rq.T
+    np.testing.assert_allclose(rebuilt, cov, atol=1e-6 + 1e-3 * max(sig) ** 2)
+    np.testing.assert_allclose(np.abs(wxyz_of(R)), np.abs(wxyz_from_matrix(R[None])[0]), atol=1e-9)
+
+
+def test_inspector_html(log_model: LogRun) -> None:
+    rec = log_model.index.ambiguous_sorted("entropy")[0]
+    view = log_model.frame_view(rec.frame)
+    html = association_html(
+        rec,
+        log_model.class_names,
+        judge(rec, log_model.index, view.landmarks),
+        None,
+        view.landmarks,
+    )
+    assert 'id="bpda-assoc-table"' in html
+    assert html.count("<tr") == len(rec.candidates) + 1
+    for col in ("D²", "CRP prior", "log N (geom.)", "c (sem.)", "posterior", "tempered"):
+        assert col in html
+    assert "α<sub>t</sub>" in html and "bpda-verdict" in html
+    j = next(iter(view.landmarks))
+    lm = landmark_html(
+        view.landmarks[j],
+        log_model.class_names,
+        log_model.index.contributions.get(j, []),
+        rec.frame,
+        log_model.index.identity(j),
+    )
+    assert f"Landmark L{j}" in lm and "class distribution" in lm and "built by" in lm
+    assert decision_kind(rec) in ("tempered", "ambiguous")
+    legend = legend_html(log_model.class_names)
+    for word in ("existing", "new", "ambiguous", "tempered", "false positive", "ground truth"):
+        assert word in legend
+
+
+def test_toggles_and_config_keys(log_model: LogRun) -> None:
+    base = Toggles.from_config(log_model.config)
+    assert base == Toggles(True, "coupled", "bpda-gmm", 1.0)
+    off = Toggles(False, "adaptive", "bpda-gmm", 2.5).apply(log_model.config)
+    assert off["tempering"]["enabled"] is False and off["backend"]["mode"] == "adaptive"
+    assert off["frontend"]["alpha"] == 2.5
+    assert config_key(base.apply(log_model.config)) == config_key(log_model.config)
+    assert config_key(off) != config_key(log_model.config)
+    assert "tempering off" in Toggles.from_config(off).describe(base)
+
+
+def test_metrics_match_the_app_composition(run: dict[str, Any], log_model: LogRun) -> None:
+    """viewer.evaluation reproduces app.run.compute_metrics (the viewer may not import app)."""
+    from bpda_slam.app.run import compute_metrics
+
+    ds, summary = run["dataset"], run["summary"]
+    ours = compute_run_metrics(ds, summary, Config())
+    theirs = compute_metrics(ds, summary, Config())
+    for k, v in theirs.items():
+        assert ours[k] == v or (isinstance(v, float) and np.isclose(ours[k], v)), k
+    # a log written without metrics gets them from its converged result
+    m = log_model.metrics
+    assert m is not None
+    for k in ("ate_rmse", "landmark_f1", "duplicate_landmarks", "association_accuracy"):
+        assert np.isclose(m[k], theirs[k]), k
+
+
+# ----------------------------------------------------------------------------- protocol
+
+
+def test_scrub_draws_the_newest_frame(viewer: ViewerHandle) -> None:
+    with ProtocolClient(viewer.port) as c:
+        s = _session(viewer)
+        slider = c.element("Frame")
+        assert c.props(slider)["max"] == 79
+        marks = c.wait_for(
+            lambda: len(c.gui[slider]["props"]["_marks"]) > 2 and c.gui[slider]["props"]["_marks"]
+        )  # ambiguous frames marked
+        assert marks[0]["label"] == "0" and marks[-1]["label"] == "79"
+        c.set_value(slider, 20)
+        c.html_containing("<b>frame 20</b>")
+        assert s.worker.idle(10) and s.worker.drawn == 20
+        draws = s.worker.draws
+        for t in range(0, 80):  # a fast drag
+            c.set_value(slider, t)
+        c.html_containing("<b>frame 79</b>")
+        assert s.worker.idle(10) and s.worker.drawn == 79
+        assert s.worker.draws - draws < 80  # never one draw per message queued up
+        assert not s.errors
+
+
+def test_step_play_and_jump_buttons(viewer: ViewerHandle, log_model: LogRun) -> None:
+    with ProtocolClient(viewer.port) as c:
+        s = _session(viewer)
+        slider = c.element("Frame")
+        c.set_value(slider, 10)
+        c.html_containing("<b>frame 10</b>")
+        c.click_button(c.element("Step"), "+10")
+        c.html_containing("<b>frame 20</b>")
+        c.click_button(c.element("Step"), "−1")
+        c.html_containing("<b>frame 19</b>")
+        amb = log_model.ambiguous_frames()
+        c.click_button(c.element("Jump"), "ambiguous ▶")
+        target = next_event(amb, 19, True)
+        c.html_containing(f"<b>frame {target}</b>")
+        c.html_containing('id="bpda-assoc-table"')  # the jump selects its decision
+        assert s.selection is not None and s.selection[0] == target
+        c.set_value(slider, 0)
+        c.html_containing("<b>frame 0</b>")
+        c.click_button(c.element("Play"))
+        c.wait_for(lambda: (s.worker.drawn or 0) >= 5, timeout=10)
+        c.click_button(c.element("Pause"))
+        assert s.worker.idle(5)
+        stopped = s.worker.drawn
+        time.sleep(0.4)
+        assert s.worker.drawn == stopped
+
+
+def test_click_detection_and_landmark(viewer: ViewerHandle, log_model: LogRun) -> None:
+    frame = log_model.ambiguous_frames()[0]
+    with ProtocolClient(viewer.port) as c:
+        s = _session(viewer)
+        c.set_value(c.element("Frame"), frame)
+        c.html_containing(f"<b>frame {frame}</b>")
+        assert s.worker.idle(10)
+        recs = log_model.frame_view(frame).associations
+        k = next(i for i, r in enumerate(recs) if r.ambiguous)
+        c.click_node("/detections/markers", k)
+        html = c.html_containing(f"Frame {frame} · detection #{recs[k].index}")
+        assert 'id="bpda-assoc-table"' in html and "tempered" in html
+        assert "right" in html or "wrong" in html  # ground truth verdict
+        assert s.selection == (frame, recs[k].index)
+        assert any(n.startswith("/selection/line_") for n in c.scene)
+        # the frame's detection list names it
+        det_list = c.element("Detection")
+        assert c.wait_for(lambda: str(c.gui[det_list]["value"]).startswith(f"#{recs[k].index}"))
+        ids = s.layers.landmark_ids
+        far = (1e4, 1e4, 1e3)  # a pick ray that passes no detection
+        c.click_node("/estimate/landmarks", 0, ray_origin=far)
+        html = c.html_containing(f"Landmark L{ids[0]}")
+        assert "class distribution" in html and "built by" in html
+        assert s.landmark == int(ids[0])
+        assert "/selection/builders" in c.scene  # lines to the detections that built it
+        # a click on a landmark whose ellipsoid holds a detection near the ray picks it
+        k2 = (k + 1) % len(recs)
+        z = recs[k2].position_world
+        c.click_node(
+            "/estimate/landmarks", 0, ray_origin=tuple(np.asarray(z) + np.array([0.0, 0.0, 5.0]))
+        )
+        c.html_containing(f"Frame {frame} · detection #{recs[k2].index}")
+        assert s.selection == (frame, recs[k2].index) and s.landmark is None
+
+
+def test_pick_from_lists(viewer: ViewerHandle, log_model: LogRun) -> None:
+    with ProtocolClient(viewer.port) as c:
+        s = _session(viewer)
+        amb = c.element(f"Ambiguous ({len(log_model.index.ambiguous)})")
+        options = c.wait_for(lambda: c.gui[amb]["props"].get("options"))
+        ent = [float(o.split("H=")[1].split(" ")[0]) for o in options[1:]]
+        assert ent == sorted(ent, reverse=True)  # sorted by entropy, highest first
+        c.set_value(amb, options[1])
+        best = log_model.index.ambiguous_sorted("entropy")[0]
+        c.html_containing(f"Frame {best.frame} · detection #{best.index}")
+        assert s.selection == (best.frame, best.index)
+        c.click_button(c.element("Ambiguous, by"), "frame")
+        by_frame = c.wait_for(
+            lambda: c.gui[amb]["props"]["options"] != options and c.gui[amb]["props"]["options"]
+        )
+        frames = [int(o.split("frame ")[1].split(" ")[0]) for o in by_frame[1:]]
+        assert frames == sorted(frames)
+        det = c.element("Detection")
+        c.set_value(c.element("Frame"), 30)
+        c.html_containing("<b>frame 30</b>")
+        opts = c.wait_for(
+            lambda: len(c.gui[det]["props"]["options"]) > 1 and c.gui[det]["props"]["options"]
+        )
+        c.set_value(det, opts[1])
+        c.html_containing("Frame 30 · detection #")
+
+
+def test_two_clients_scrub_and_select_independently(viewer: ViewerHandle) -> None:
+    with ProtocolClient(viewer.port) as a:
+        sa = _session(viewer, 1)
+        with ProtocolClient(viewer.port) as b:
+            sb = _session(viewer, 2)
+            assert sa is not sb
+            a.set_value(a.element("Frame"), 12)
+            b.set_value(b.element("Frame"), 55)
+            a.html_containing("<b>frame 12</b>")
+            b.html_containing("<b>frame 55</b>")
+            assert sa.worker.idle(10) and sb.worker.idle(10)
+            assert (sa.worker.drawn, sb.worker.drawn) == (12, 55)
+            a.click_node("/detections/markers", 0)
+            a.html_containing("Frame 12 · detection #")
+            assert sa.selection is not None and sa.selection[0] == 12
+            assert sb.selection is None
+
+
+def test_scrub_timing_is_bounded(viewer: ViewerHandle) -> None:
+    viewer.model.wait_indexed(30)
+    frames = np.random.default_rng(0).integers(0, 80, 40).tolist()
+    ms = scrub_timings(viewer, frames)
+    assert np.percentile(ms, 95) < 100  # generous here; docs/viewer.md has the measurement
+
+
+def test_layer_toggles_hide_nodes(viewer: ViewerHandle) -> None:
+    with ProtocolClient(viewer.port) as c:
+        s = _session(viewer)
+        box = c.element("Ground truth")
+        c.set_value(box, False)
+        c.wait_for(lambda: not s.layers.flags.ground_truth)
+        assert s.worker.idle(5)
+        assert all(not n.visible for n in s.layers._gt_nodes)
+
+
+def test_tempering_toggle_reruns_and_caches(run: dict[str, Any]) -> None:
+    handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=True)
+    try:
+        with ProtocolClient(handle.port) as c:
+            s = _session(handle)
+            base = s.variant
+            temper = c.element("Tempering")
+            t0 = time.monotonic()
+            c.set_value(temper, False)
+            c.wait_for(lambda: s.variant is not base, timeout=10)
+            rerun = s.variant
+            c.wait_for(lambda: rerun.status == "finished", timeout=90)
+            took = time.monotonic() - t0
+            table = c.html_containing("previous<br>", timeout=20)
+            assert "tempering off" in table and "ATE RMSE" in table and "Δ" in table
+            assert s.ghost is base
+            assert rerun.model.metrics is not None
+            assert len(rerun.model.tempered_frames()) == 0  # tempering really is off
+            assert took < 90
+            # switching again while a re-run streams cancels the stale one
+            mode = c.element("Back-end mode")
+            c.set_value(mode, "decoupled")
+            c.wait_for(lambda: s.variant is not rerun and s.variant.status == "running", 30)
+            stale = s.variant
+            c.set_value(mode, "coupled")
+            c.wait_for(lambda: stale.status == "cancelled", timeout=20)
+            # back to the first configuration: the cached variant, no new run
+            assert s.variant is rerun and rerun.status == "finished"
+            c.set_value(temper, True)
+            c.wait_for(lambda: s.variant is base, timeout=10)
+            assert not s.errors
+    finally:
+        handle.stop()
+
+
+def test_demo_streams_live_then_stays_open() -> None:
+    handle = serve_demo(
+        "sim:aliased?frames=40&spacing=0.5", port=0, block=False, announce=False, prewarm=False
+    )
+    try:
+        with ProtocolClient(handle.port) as c:
+            s = _session(handle)
+            c.wait_for(lambda: s.follow or handle.model.finished, timeout=10)
+            assert handle.wait_finished(120)
+            c.html_containing("40 frames, finished", timeout=20)
+            c.html_containing("<b>frame 39</b>", timeout=20)  # followed the live head
+            assert handle.model.metrics is not None
+            assert not s.errors
+    finally:
+        handle.stop()
+
+
+def test_serve_log_rejects_a_file_that_is_not_a_log(tmp_path: Path) -> None:
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not mcap")
+    with pytest.raises(ValueError):
+        serve_log(bad, port=0, block=False, announce=False)

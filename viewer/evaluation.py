@@ -1,0 +1,143 @@
+"""Metrics of runs shown in the viewer (DESIGN.md §5), through ``bpda_slam.core.metrics``.
+
+:func:`compute_run_metrics` is the composition of ``bpda_slam.app.run.compute_metrics`` (plus
+the extra keys ``app.run.run`` adds), reproduced here because the viewer may not import
+``app`` (DESIGN.md §7). :func:`metrics_from_log` evaluates a run log that was written without
+metrics, from its converged result and association records.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+
+from bpda_slam.core.config import Config, load_config
+from bpda_slam.core.metrics import evaluate
+from bpda_slam.core.types import Dataset, Decision, RunSummary
+
+TABLE_ROWS: tuple[tuple[str, str, int], ...] = (
+    ("ate_rmse", "ATE RMSE (m)", -1),
+    ("landmark_f1", "landmark F1", +1),
+    ("duplicate_landmarks", "duplicates", -1),
+    ("association_accuracy", "association accuracy", +1),
+    ("num_landmarks", "landmarks (confirmed)", 0),
+    ("ari", "ARI", +1),
+    ("runtime_s", "runtime (s)", -1),
+)
+"""Rows of the viewer's metrics table: key, label, and whether higher (+1) or lower (-1) is
+better (0: neither)."""
+
+DecisionRow = tuple[int, int, int | None, Decision, int | None, bool]
+"""(frame, detection index, landmark, decision, ground-truth landmark, has ground truth)."""
+
+
+def compute_run_metrics(dataset: Dataset, summary: RunSummary, config: Config) -> dict[str, Any]:
+    """DESIGN.md §5 metrics of a finished run against the data set's ground truth (the same
+    composition as ``bpda_slam.app.run.compute_metrics`` and ``run``)."""
+    by_index = {f.index: f for f in dataset}
+    gt_T = None
+    if all(by_index[int(i)].T_world_body_gt is not None for i in summary.frames):
+        gt_T = np.stack([by_index[int(i)].T_world_body_gt for i in summary.frames])
+    gt_lm = dataset.ground_truth_landmarks
+    detection_gt = None
+    if any(d.has_gt for f in dataset for d in f.detections):
+        detection_gt = {
+            (f.index, i if d.source_index is None else d.source_index): d.gt_landmark
+            for f in dataset
+            for i, d in enumerate(f.detections)
+            if d.has_gt
+        }
+    lms = summary.landmarks
+    metrics = evaluate(
+        est_T=summary.trajectory,
+        gt_T=gt_T,
+        est_landmark_ids=np.array([lm.id for lm in lms], dtype=np.int64),
+        est_landmark_pos=np.array([lm.mean for lm in lms]).reshape(-1, 3),
+        est_landmark_class=np.array(
+            [int(np.argmax(lm.class_counts)) for lm in lms], dtype=np.int64
+        ),
+        gt_landmark_ids=None if gt_lm is None else np.array([g.id for g in gt_lm], dtype=np.int64),
+        gt_landmark_pos=None
+        if gt_lm is None
+        else np.array([g.position for g in gt_lm]).reshape(-1, 3),
+        gt_landmark_class=None
+        if gt_lm is None
+        else np.array([g.class_index for g in gt_lm], dtype=np.int64),
+        assignments=summary.associations,
+        detection_gt=detection_gt,
+        match_radius=config.metrics.match_radius,
+        frontend_ms=summary.frontend_ms,
+        backend_ms=summary.backend_ms,
+        runtime_s=summary.runtime_s,
+        skipped_detections=summary.skipped_detections,
+        trajectory_label="converged",
+    )
+    metrics["backend_recoveries"] = summary.backend_recoveries
+    metrics.update({f"{k}_decisions": v for k, v in summary.extra.get("counts", {}).items()})
+    return metrics
+
+
+def metrics_from_log(
+    log: Any,
+    inputs: Any,
+    config: Mapping[str, Any],
+    decisions: Iterable[DecisionRow] | None = None,
+) -> dict[str, Any] | None:
+    """Metrics of a finished run log without stored metrics, or ``None`` when the log has no
+    converged result (an interrupted run). ``decisions`` are the log's records reduced to
+    :data:`DecisionRow` (read from the log when not given)."""
+    conv = log.converged
+    if conv is None:
+        return None
+    if decisions is None:
+        decisions = [
+            (r.frame, r.index, r.landmark, r.decision, r.gt_landmark, r.has_gt)
+            for r in log.all_associations()
+        ]
+    rows = list(decisions)
+    final = conv.landmarks
+    assignments = [
+        (f, i, j if (j is not None and j in final) else None)
+        for f, i, j, dec, _, _ in rows
+        if dec is not Decision.SKIPPED
+    ]
+    detection_gt = {(f, i): g for f, i, _, _, g, has in rows if has} or None
+    gt_T = None
+    poses = [inputs.ground_truth_pose(int(t)) for t in conv.frames]
+    if poses and all(p is not None for p in poses):
+        gt_T = np.stack(poses)
+    gt_lm = inputs.ground_truth_landmarks
+    lms = list(final.values())
+    fe = np.asarray(log.frontend_ms, dtype=float)
+    be = np.asarray(log.backend_ms, dtype=float)
+    summary = getattr(log, "summary", None) or {}
+    runtime = summary.get("runtime_s") if isinstance(summary, dict) else None
+    if not isinstance(runtime, int | float) or not np.isfinite(runtime):
+        runtime = float(np.nansum(fe) + np.nansum(be)) / 1e3
+    cfg = load_config(dict(config)) if config else Config()
+    return evaluate(
+        est_T=conv.trajectory,
+        gt_T=gt_T,
+        est_landmark_ids=np.array([lm.id for lm in lms], dtype=np.int64),
+        est_landmark_pos=np.array([lm.mean for lm in lms]).reshape(-1, 3),
+        est_landmark_class=np.array(
+            [int(np.argmax(lm.class_counts)) for lm in lms], dtype=np.int64
+        ),
+        gt_landmark_ids=None if gt_lm is None else np.array([g.id for g in gt_lm], dtype=np.int64),
+        gt_landmark_pos=None
+        if gt_lm is None
+        else np.array([g.position for g in gt_lm]).reshape(-1, 3),
+        gt_landmark_class=None
+        if gt_lm is None
+        else np.array([g.class_index for g in gt_lm], dtype=np.int64),
+        assignments=assignments,
+        detection_gt=detection_gt,
+        match_radius=cfg.metrics.match_radius,
+        frontend_ms=np.nan_to_num(fe),
+        backend_ms=np.nan_to_num(be),
+        runtime_s=float(runtime),
+        skipped_detections=0,
+        trajectory_label="converged",
+    )

@@ -1,0 +1,993 @@
+"""Run models: what the viewer draws, behind one small interface (docs/viewer.md).
+
+The viewer never talks to a run log or an estimator directly. It asks a :class:`RunModel` for
+
+- the frame count (``total_frames`` expected, ``num_frames()`` computed so far),
+- :meth:`RunModel.frame_view` — the state *as estimated at* frame ``t``: the trajectory up to
+  ``t``, the current pose, every landmark held then (tentative ones included) and that frame's
+  association records (DESIGN.md §2.8),
+- the run-wide indexes of :class:`RunIndex` (ambiguous decisions, which detections built a
+  landmark, the ground-truth object a landmark stands for, per-frame entropy),
+- ground truth (trajectory positions and landmarks) when the data set has it.
+
+Two implementations:
+
+- :class:`LiveRun` is a pipeline sink (``on_start``/``on_step``/``on_finish``) held in memory.
+  ``bpda-slam demo`` streams the estimator's steps into it as they happen, and re-runs started
+  from the viewer stream into one from a worker process (as compact :class:`StepDelta`).
+- :class:`LogRun` adapts a run log opened with :func:`bpda_slam.datasets.runlog.open_log`.
+
+Frames are numbered ``0..N-1`` (as in scenario files and run logs).
+
+**Trajectory history.** The estimator reports every pose iSAM2 moved, and iSAM2 moves most
+past poses by micrometres each step. Like the run log, the live model keeps a past position
+only when it moved more than ``position_tolerance`` metres since it was last kept, plus a full
+copy every :data:`CHECKPOINT_EVERY` frames; the current pose is always exact.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, OrderedDict
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from bpda_slam.core.types import (
+    AssociationRecord,
+    Dataset,
+    Decision,
+    Detection,
+    GroundTruthLandmark,
+    LandmarkState,
+    LandmarkStatus,
+    RunSummary,
+    SensorModel,
+    StepResult,
+)
+
+CHECKPOINT_EVERY = 32
+"""Frames between full copies of the trajectory and landmark set in :class:`LiveRun`."""
+DEFAULT_POSITION_TOLERANCE = 1e-4
+"""Metres: past positions that moved less than this since last kept are not kept again."""
+MIN_COMPONENT_WEIGHT = 0.05
+"""A candidate with at least this final weight counts as having updated its landmark
+(DESIGN.md §2.6 ``min_component_weight`` default; the run's own value is used when known)."""
+VIEW_CACHE = 64
+"""Frame views kept per model (scrubbing back and forth redraws recent frames)."""
+
+
+class ViewerError(ValueError):
+    """The viewer cannot show a run (frames not numbered 0..N-1, a frame out of range, ...)."""
+
+
+# ----------------------------------------------------------------------------- value types
+
+
+@dataclass(frozen=True)
+class FrameView:
+    """What the estimator held at frame ``shown`` (== ``frame`` once that frame is computed).
+
+    ``trajectory_frames`` (M,) and ``trajectory_positions`` (M, 3) are the world positions of
+    frames ``0..shown`` as estimated at ``shown``; ``T_world_body`` (4, 4) is the pose of
+    ``shown``. ``landmarks`` maps id to state (tentative ones included). ``associations`` are
+    the frame's records (DESIGN.md §2.8) in detection order.
+    """
+
+    frame: int
+    shown: int
+    stamp: float
+    trajectory_frames: np.ndarray
+    trajectory_positions: np.ndarray
+    T_world_body: np.ndarray
+    landmarks: Mapping[int, LandmarkState]
+    associations: tuple[AssociationRecord, ...]
+    T_world_body_gt: np.ndarray | None
+
+    @property
+    def computed(self) -> bool:
+        """False while the requested frame has not been estimated yet (a streaming run)."""
+        return self.frame == self.shown
+
+
+@dataclass(frozen=True)
+class Contribution:
+    """One detection that updated (or created) a landmark: its ``frame``, detection
+    ``index``, final association ``weight``, whether the landmark was its ``dominant``
+    hypothesis, its ground-truth landmark id when known, and its world position (3,)."""
+
+    frame: int
+    index: int
+    weight: float
+    dominant: bool
+    gt_landmark: int | None
+    has_gt: bool
+    position_world: np.ndarray
+
+
+@dataclass(frozen=True)
+class FrameSeries:
+    """Per-frame aggregates for the plots.
+
+    ``frames`` (N,) with ``position_error`` (N,) metres of the online pose against ground
+    truth (``None`` without it), ``entropy_max``/``entropy_mean`` (N,) of that frame's
+    decisions (NaN when it had none). Landmark counts are given at ``count_frames`` (a subset
+    of frames for long logs): ``confirmed``, ``tentative`` and ``gt_seen`` (distinct
+    ground-truth landmarks detected so far, ``None`` without ground-truth ids).
+    """
+
+    frames: np.ndarray
+    position_error: np.ndarray | None
+    entropy_max: np.ndarray
+    entropy_mean: np.ndarray
+    count_frames: np.ndarray
+    confirmed: np.ndarray
+    tentative: np.ndarray
+    gt_seen: np.ndarray | None
+    gt_total: int | None
+
+
+@dataclass(frozen=True)
+class StepDelta:
+    """A :class:`~bpda_slam.core.types.StepResult` reduced to what the viewer keeps: the exact
+    current pose, the past positions that moved beyond the tolerance, the landmark changes and
+    the association records. This is what a re-run worker sends over its pipe."""
+
+    frame: int
+    stamp: float
+    T_world_body: np.ndarray
+    moved_frames: np.ndarray
+    moved_positions: np.ndarray
+    landmarks_changed: tuple[LandmarkState, ...]
+    landmarks_removed: tuple[int, ...]
+    associations: tuple[AssociationRecord, ...]
+    frontend_ms: float
+    backend_ms: float
+
+
+class DeltaEncoder:
+    """Turns consecutive :class:`StepResult` into :class:`StepDelta` (see the module
+    docstring, "Trajectory history")."""
+
+    def __init__(self, position_tolerance: float = DEFAULT_POSITION_TOLERANCE) -> None:
+        self.tolerance = float(position_tolerance)
+        self._kept = np.zeros((0, 3))
+
+    def encode(self, result: StepResult) -> StepDelta:
+        frames = np.asarray(result.changed_frames, dtype=np.int64).reshape(-1)
+        pos = np.asarray(result.changed_poses, dtype=float).reshape(-1, 4, 4)[:, :3, 3]
+        need = max(int(frames.max()) + 1 if len(frames) else 0, result.frame + 1)
+        if need > len(self._kept):
+            grown = np.full((need, 3), np.nan)
+            grown[: len(self._kept)] = self._kept
+            self._kept = grown
+        old = self._kept[frames]
+        moved = ~np.isfinite(old).all(axis=1) | (np.abs(pos - old).max(axis=1) > self.tolerance)
+        moved |= frames == result.frame
+        fr, p = frames[moved], pos[moved]
+        if result.frame not in set(fr.tolist()):
+            fr = np.append(fr, result.frame)
+            p = np.vstack([p, result.T_world_body[:3, 3]])
+        self._kept[fr] = p
+        return StepDelta(
+            frame=int(result.frame),
+            stamp=float(result.stamp),
+            T_world_body=np.asarray(result.T_world_body, dtype=float),
+            moved_frames=fr,
+            moved_positions=p,
+            landmarks_changed=tuple(result.landmarks_changed),
+            landmarks_removed=tuple(int(j) for j in result.landmarks_removed),
+            associations=tuple(result.associations),
+            frontend_ms=float(result.timings.frontend_ms),
+            backend_ms=float(result.timings.backend_ms),
+        )
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+class RunInputs(Protocol):
+    """The inputs of a run the viewer needs besides the estimator's output."""
+
+    class_names: tuple[str, ...]
+    sensor: SensorModel | None
+    ground_truth_landmarks: tuple[GroundTruthLandmark, ...] | None
+
+    def __len__(self) -> int: ...
+
+    def detections(self, frame: int) -> tuple[Detection, ...]: ...
+
+    def ground_truth_positions(self) -> np.ndarray | None: ...
+
+    def ground_truth_pose(self, frame: int) -> np.ndarray | None: ...
+
+
+class DatasetInputs:
+    """:class:`RunInputs` over an in-memory data set (``sim:*`` or a scenario read whole)."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+        self.class_names = tuple(dataset.class_names)
+        self.sensor = dataset.sensor
+        self.ground_truth_landmarks = dataset.ground_truth_landmarks
+        n = len(dataset)
+        gt = [dataset[i].T_world_body_gt for i in range(n)]
+        self._gt_T: np.ndarray | None = None
+        if n and all(g is not None for g in gt):
+            self._gt_T = np.stack(gt)  # type: ignore[arg-type]
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def detections(self, frame: int) -> tuple[Detection, ...]:
+        return tuple(self.dataset[frame].detections)
+
+    def ground_truth_positions(self) -> np.ndarray | None:
+        return None if self._gt_T is None else self._gt_T[:, :3, 3]
+
+    def ground_truth_pose(self, frame: int) -> np.ndarray | None:
+        return None if self._gt_T is None else self._gt_T[frame]
+
+
+# ----------------------------------------------------------------------------- run index
+
+
+class RunIndex:
+    """Indexes over every association record of a run, filled frame by frame.
+
+    - ``contributions[j]``: the detections that updated landmark ``j`` (its dominant
+      hypothesis or, when the strategy updates softly (``soft``: bpda-gmm, pda-fixed), a
+      candidate that kept at least ``min_weight`` of the final posterior);
+    - :meth:`identity`: the ground-truth object a landmark stands for (the majority over the
+      ground-truth ids of the detections whose dominant hypothesis it was);
+    - ``ambiguous``: every ambiguous record (DESIGN.md §2.5), in frame order;
+    - per-frame entropy (max and mean) and the number of distinct ground-truth landmarks
+      detected so far.
+    """
+
+    def __init__(self, min_weight: float = MIN_COMPONENT_WEIGHT, soft: bool = True) -> None:
+        self.min_weight = float(min_weight)
+        self.soft = bool(soft)
+        self.contributions: dict[int, list[Contribution]] = {}
+        self._votes: dict[int, Counter[int | None]] = {}
+        self.ambiguous: list[AssociationRecord] = []
+        self.entropy_max: list[float] = []
+        self.entropy_mean: list[float] = []
+        self.gt_seen: list[int] = []
+        self.has_detection_gt = False
+        self._seen: set[int] = set()
+        self.frames_indexed = 0
+        self.lock = threading.RLock()
+
+    def add_frame(self, frame: int, records: Sequence[AssociationRecord]) -> None:
+        """Index frame ``frame`` (frames must come in order 0, 1, 2, ...)."""
+        with self.lock:
+            if frame != self.frames_indexed:
+                raise ViewerError(f"run index: frame {frame} after {self.frames_indexed - 1}")
+            ent = [r.entropy for r in records if len(r.candidates) > 1]
+            self.entropy_max.append(max(ent) if ent else float("nan"))
+            self.entropy_mean.append(float(np.mean(ent)) if ent else float("nan"))
+            for r in records:
+                if r.has_gt:
+                    self.has_detection_gt = True
+                    if r.gt_landmark is not None:
+                        self._seen.add(int(r.gt_landmark))
+                if r.ambiguous:
+                    self.ambiguous.append(r)
+                if r.landmark is None or r.decision not in (Decision.EXISTING, Decision.NEW):
+                    continue
+                if r.decision is Decision.NEW:
+                    self._contribute(r.landmark, r, 1.0, True)
+                else:
+                    for c in r.candidates:
+                        if c.landmark is None:
+                            continue
+                        dom = c.landmark == r.landmark
+                        if dom or (self.soft and c.tempered_posterior >= self.min_weight):
+                            self._contribute(c.landmark, r, c.tempered_posterior, dom)
+                if r.has_gt:
+                    self._votes.setdefault(r.landmark, Counter())[r.gt_landmark] += 1
+            self.gt_seen.append(len(self._seen))
+            self.frames_indexed += 1
+
+    def identity(self, landmark: int) -> tuple[int | None, float] | None:
+        """``(ground-truth id or None for false positives, share of the votes)`` of the
+        object ``landmark`` stands for, or ``None`` when no detection of it has ground truth."""
+        with self.lock:
+            votes = self._votes.get(landmark)
+            if not votes:
+                return None
+            gt, n = votes.most_common(1)[0]
+            return gt, n / sum(votes.values())
+
+    def _contribute(self, j: int, r: AssociationRecord, weight: float, dominant: bool) -> None:
+        self.contributions.setdefault(j, []).append(
+            Contribution(
+                r.frame,
+                r.index,
+                float(weight),
+                dominant,
+                r.gt_landmark,
+                r.has_gt,
+                r.position_world,
+            )
+        )
+
+    def ambiguous_sorted(self, by: str = "entropy") -> list[AssociationRecord]:
+        """Ambiguous records sorted by entropy (highest first) or by frame."""
+        with self.lock:
+            recs = list(self.ambiguous)
+        if by == "entropy":
+            recs.sort(key=lambda r: (-r.entropy, r.frame, r.index))
+        return recs
+
+
+# ----------------------------------------------------------------------------- protocol
+
+
+@runtime_checkable
+class RunModel(Protocol):
+    """The viewer's view of one run (see the module docstring)."""
+
+    label: str
+    class_names: tuple[str, ...]
+    config: dict[str, Any]
+    strategy: str
+    index: RunIndex
+    inputs: RunInputs
+
+    @property
+    def total_frames(self) -> int: ...
+
+    @property
+    def finished(self) -> bool: ...
+
+    @property
+    def version(self) -> int: ...
+
+    @property
+    def metrics(self) -> dict[str, Any] | None: ...
+
+    def num_frames(self) -> int: ...
+
+    def frame_view(self, frame: int) -> FrameView: ...
+
+    def ambiguous_frames(self) -> list[int]: ...
+
+    def tempered_frames(self) -> list[int]: ...
+
+    def series(self) -> FrameSeries: ...
+
+
+def _clamp_frame(model: RunModel, frame: int) -> tuple[int, int]:
+    n = model.num_frames()
+    if n == 0:
+        raise ViewerError(f"{model.label}: no frame has been computed yet")
+    t = int(frame)
+    if not 0 <= t < max(model.total_frames, n):
+        raise ViewerError(f"{model.label}: frame {t} is outside 0..{model.total_frames - 1}")
+    return t, min(t, n - 1)
+
+
+SOFT_STRATEGIES = frozenset({"bpda-gmm", "pda-fixed"})
+"""Strategies whose every kept candidate updates its landmark (DESIGN.md §2.6)."""
+
+
+def _new_index(config: Mapping[str, Any]) -> RunIndex:
+    return RunIndex(_min_weight(config), str(config.get("strategy", "bpda-gmm")) in SOFT_STRATEGIES)
+
+
+def _min_weight(config: Mapping[str, Any]) -> float:
+    fe = config.get("frontend") if isinstance(config, Mapping) else None
+    if isinstance(fe, Mapping) and isinstance(fe.get("min_component_weight"), int | float):
+        return float(fe["min_component_weight"])
+    return MIN_COMPONENT_WEIGHT
+
+
+# ----------------------------------------------------------------------------- live model
+
+
+class LiveRun:
+    """A run held in memory, fed by the pipeline as a sink or by :meth:`add_delta`.
+
+    Thread-safe: one thread writes (the pipeline, or a re-run's reader thread), any number
+    read. ``listeners`` are called (without arguments) after every step and at the end.
+    """
+
+    def __init__(
+        self,
+        label: str = "live run",
+        inputs: RunInputs | None = None,
+        *,
+        position_tolerance: float = DEFAULT_POSITION_TOLERANCE,
+    ) -> None:
+        self.label = label
+        self.inputs: RunInputs = inputs  # type: ignore[assignment]
+        self.class_names: tuple[str, ...] = () if inputs is None else tuple(inputs.class_names)
+        self.config: dict[str, Any] = {}
+        self.strategy = ""
+        self.index = RunIndex()
+        self.summary: RunSummary | None = None
+        self.error: str | None = None
+        self._metrics: dict[str, Any] | None = None
+        self._total = 0 if inputs is None else len(inputs)
+        self._lock = threading.RLock()
+        self._encoder = DeltaEncoder(position_tolerance)
+        self._version = 0
+        self._finished = False
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._records: list[tuple[AssociationRecord, ...]] = []
+        self._frontend_ms: list[float] = []
+        self._backend_ms: list[float] = []
+        self._pos_kept = np.zeros((0, 3))
+        self._pos_deltas: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pos_ckpt: dict[int, np.ndarray] = {}
+        self._lm_current: dict[int, LandmarkState] = {}
+        self._lm_deltas: list[tuple[tuple[LandmarkState, ...], tuple[int, ...]]] = []
+        self._lm_ckpt: dict[int, dict[int, LandmarkState]] = {}
+        self._n_confirmed: list[int] = []
+        self._n_tentative: list[int] = []
+        self._status_counts = {s: 0 for s in LandmarkStatus}
+        self._ambiguous_frames: list[int] = []
+        self._tempered_frames: list[int] = []
+        self._views: OrderedDict[int, FrameView] = OrderedDict()
+        self.listeners: list[Callable[[], None]] = []
+        self.started_at = time.perf_counter()
+        self.finished_at: float | None = None
+
+    # -- sink protocol ---------------------------------------------------------------------
+
+    def on_start(self, dataset: Dataset, config: dict) -> None:
+        """Take the run's inputs and resolved configuration (pipeline sink protocol)."""
+        with self._lock:
+            if self.inputs is None:
+                self.inputs = DatasetInputs(dataset)
+            self.start(config, len(dataset), tuple(dataset.class_names))
+
+    def on_step(self, result: StepResult) -> None:
+        self.add_delta(self._encoder.encode(result))
+
+    def on_finish(self, summary: RunSummary) -> None:
+        self.summary = summary
+        self.finish()
+
+    # -- feeding ---------------------------------------------------------------------------
+
+    def start(self, config: dict, total_frames: int, class_names: Sequence[str]) -> None:
+        """Begin a run of ``total_frames`` frames with the resolved ``config``."""
+        with self._lock:
+            self.config = dict(config)
+            self.strategy = str(config.get("strategy", ""))
+            self.class_names = tuple(class_names)
+            self._total = int(total_frames)
+            self.index = _new_index(config)
+            self.started_at = time.perf_counter()
+        self._notify()
+
+    def add_delta(self, d: StepDelta) -> None:
+        """Append one step (frames must arrive in order 0, 1, 2, ...)."""
+        with self._lock:
+            t = len(self._poses)
+            if d.frame != t:
+                raise ViewerError(
+                    f"{self.label}: frame {d.frame} arrived after frame {t - 1}; the viewer "
+                    "needs frames numbered 0..N-1 in order"
+                )
+            self._stamps.append(d.stamp)
+            self._poses.append(np.asarray(d.T_world_body, dtype=float))
+            self._records.append(tuple(d.associations))
+            self._frontend_ms.append(d.frontend_ms)
+            self._backend_ms.append(d.backend_ms)
+            need = t + 1
+            if len(d.moved_frames):
+                need = max(need, int(np.max(d.moved_frames)) + 1)
+            if need > len(self._pos_kept):
+                cap = max(need, 2 * len(self._pos_kept), 64)
+                grown = np.full((cap, 3), np.nan)
+                grown[: len(self._pos_kept)] = self._pos_kept
+                self._pos_kept = grown
+            self._pos_kept[d.moved_frames] = d.moved_positions
+            self._pos_kept[t] = d.T_world_body[:3, 3]
+            self._pos_deltas.append((np.asarray(d.moved_frames), np.asarray(d.moved_positions)))
+            for st in d.landmarks_changed:
+                old = self._lm_current.get(st.id)
+                if old is not None:
+                    self._status_counts[old.status] -= 1
+                self._lm_current[st.id] = st
+                self._status_counts[st.status] += 1
+            for j in d.landmarks_removed:
+                old = self._lm_current.pop(j, None)
+                if old is not None:
+                    self._status_counts[old.status] -= 1
+            self._lm_deltas.append((tuple(d.landmarks_changed), tuple(d.landmarks_removed)))
+            if t % CHECKPOINT_EVERY == 0:
+                self._pos_ckpt[t] = self._pos_kept[: t + 1].copy()
+                self._lm_ckpt[t] = dict(self._lm_current)
+            self._n_confirmed.append(self._status_counts[LandmarkStatus.CONFIRMED])
+            self._n_tentative.append(self._status_counts[LandmarkStatus.TENTATIVE])
+            if any(r.ambiguous for r in d.associations):
+                self._ambiguous_frames.append(t)
+            if any(r.tempered for r in d.associations):
+                self._tempered_frames.append(t)
+            self.index.add_frame(t, d.associations)
+            self._version += 1
+        self._notify()
+
+    def finish(self, metrics: dict[str, Any] | None = None) -> None:
+        """Mark the run finished (``metrics`` may also come later via :meth:`set_metrics`)."""
+        with self._lock:
+            self._finished = True
+            self.finished_at = time.perf_counter()
+            if metrics is not None:
+                self._metrics = dict(metrics)
+            self._version += 1
+        self._notify()
+
+    def set_metrics(self, metrics: dict[str, Any] | None) -> None:
+        with self._lock:
+            self._metrics = None if metrics is None else dict(metrics)
+            self._version += 1
+        self._notify()
+
+    def fail(self, message: str) -> None:
+        """The run stopped with an error (the frames so far stay viewable)."""
+        with self._lock:
+            self.error = message
+            self._finished = True
+            self._version += 1
+        self._notify()
+
+    def _notify(self) -> None:
+        for fn in list(self.listeners):
+            fn()
+
+    # -- model protocol --------------------------------------------------------------------
+
+    @property
+    def total_frames(self) -> int:
+        return max(self._total, len(self._poses))
+
+    @property
+    def finished(self) -> bool:
+        return self._finished
+
+    @property
+    def version(self) -> int:
+        return self._version
+
+    @property
+    def metrics(self) -> dict[str, Any] | None:
+        return self._metrics
+
+    def num_frames(self) -> int:
+        return len(self._poses)
+
+    def frame_view(self, frame: int) -> FrameView:
+        t, s = _clamp_frame(self, frame)
+        with self._lock:
+            view = self._views.get(s)
+            if view is None:
+                view = self._build_view(s)
+                self._views[s] = view
+                if len(self._views) > VIEW_CACHE:
+                    self._views.popitem(last=False)
+            else:
+                self._views.move_to_end(s)
+        if t != s:
+            view = FrameView(
+                t,
+                s,
+                view.stamp,
+                view.trajectory_frames,
+                view.trajectory_positions,
+                view.T_world_body,
+                view.landmarks,
+                view.associations,
+                view.T_world_body_gt,
+            )
+        return view
+
+    def _build_view(self, s: int) -> FrameView:
+        c = (s // CHECKPOINT_EVERY) * CHECKPOINT_EVERY
+        pos = np.full((s + 1, 3), np.nan)
+        base = self._pos_ckpt[c]
+        pos[: len(base)] = base
+        lms = dict(self._lm_ckpt[c])
+        for k in range(c + 1, s + 1):
+            fr, p = self._pos_deltas[k]
+            keep = fr <= s
+            pos[fr[keep]] = p[keep]
+            changed, removed = self._lm_deltas[k]
+            for st in changed:
+                lms[st.id] = st
+            for j in removed:
+                lms.pop(j, None)
+        frames = np.flatnonzero(np.isfinite(pos).all(axis=1))
+        gt = None if self.inputs is None else self.inputs.ground_truth_pose(s)
+        return FrameView(
+            s,
+            s,
+            self._stamps[s],
+            frames,
+            pos[frames],
+            self._poses[s],
+            lms,
+            self._records[s],
+            gt,
+        )
+
+    def ambiguous_frames(self) -> list[int]:
+        with self._lock:
+            return list(self._ambiguous_frames)
+
+    def tempered_frames(self) -> list[int]:
+        with self._lock:
+            return list(self._tempered_frames)
+
+    def online_positions(self) -> np.ndarray:
+        """``(n, 3)``: each computed frame's position as estimated at that frame."""
+        with self._lock:
+            return np.array([T[:3, 3] for T in self._poses]).reshape(-1, 3)
+
+    def series(self) -> FrameSeries:
+        with self._lock:
+            n = len(self._poses)
+            frames = np.arange(n)
+            online = np.array([T[:3, 3] for T in self._poses]).reshape(-1, 3)
+            ent_max = np.asarray(self.index.entropy_max[:n], dtype=float)
+            ent_mean = np.asarray(self.index.entropy_mean[:n], dtype=float)
+            confirmed = np.asarray(self._n_confirmed, dtype=float)
+            tentative = np.asarray(self._n_tentative, dtype=float)
+            seen = np.asarray(self.index.gt_seen[:n], dtype=float)
+        return _series(
+            self.inputs,
+            frames,
+            online,
+            ent_max,
+            ent_mean,
+            frames,
+            confirmed,
+            tentative,
+            seen if self.index.has_detection_gt else None,
+        )
+
+    def timings(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            return np.asarray(self._frontend_ms), np.asarray(self._backend_ms)
+
+
+def _series(
+    inputs: RunInputs | None,
+    frames: np.ndarray,
+    online: np.ndarray,
+    ent_max: np.ndarray,
+    ent_mean: np.ndarray,
+    count_frames: np.ndarray,
+    confirmed: np.ndarray,
+    tentative: np.ndarray,
+    gt_seen: np.ndarray | None,
+) -> FrameSeries:
+    err = None
+    gt_pos = None if inputs is None else inputs.ground_truth_positions()
+    if gt_pos is not None and len(frames):
+        m = min(len(gt_pos), len(online))
+        err = np.full(len(frames), np.nan)
+        err[:m] = np.linalg.norm(online[:m] - gt_pos[:m], axis=1)
+    gt_lm = None if inputs is None else inputs.ground_truth_landmarks
+    return FrameSeries(
+        frames=frames.astype(float),
+        position_error=err,
+        entropy_max=ent_max,
+        entropy_mean=ent_mean,
+        count_frames=count_frames.astype(float),
+        confirmed=confirmed,
+        tentative=tentative,
+        gt_seen=gt_seen,
+        gt_total=None if gt_lm is None else len(gt_lm),
+    )
+
+
+# ----------------------------------------------------------------------------- log model
+
+
+def _T_from_pose7(p: np.ndarray) -> np.ndarray:
+    """``(N, 7)`` ``[x, y, z, qx, qy, qz, qw]`` to ``(N, 4, 4)``."""
+    p = np.asarray(p, dtype=float).reshape(-1, 7)
+    x, y, z, w = p[:, 3], p[:, 4], p[:, 5], p[:, 6]
+    n = np.sqrt(x * x + y * y + z * z + w * w)
+    n[n == 0] = 1.0
+    x, y, z, w = x / n, y / n, z / n, w / n
+    T = np.zeros((len(p), 4, 4))
+    T[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    T[:, 0, 1] = 2 * (x * y - z * w)
+    T[:, 0, 2] = 2 * (x * z + y * w)
+    T[:, 1, 0] = 2 * (x * y + z * w)
+    T[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    T[:, 1, 2] = 2 * (y * z - x * w)
+    T[:, 2, 0] = 2 * (x * z - y * w)
+    T[:, 2, 1] = 2 * (y * z + x * w)
+    T[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    T[:, :3, 3] = p[:, :3]
+    T[:, 3, 3] = 1.0
+    return T
+
+
+class LogInputs:
+    """:class:`RunInputs` read from a run log (which is also the run's scenario file)."""
+
+    def __init__(self, log: Any, lock: threading.RLock) -> None:
+        self._log = log
+        self._lock = lock
+        self.class_names = tuple(log.class_names)
+        self.ground_truth_landmarks = log.ground_truth_landmarks
+        self.sensor = _log_sensor(log)
+        self._gt_T = _log_ground_truth(log)
+
+    def __len__(self) -> int:
+        return int(self._log.num_frames)
+
+    def detections(self, frame: int) -> tuple[Detection, ...]:
+        with self._lock:
+            return tuple(self._log.detections_at(frame))
+
+    def ground_truth_positions(self) -> np.ndarray | None:
+        return None if self._gt_T is None else self._gt_T[:, :3, 3]
+
+    def ground_truth_pose(self, frame: int) -> np.ndarray | None:
+        if self._gt_T is None or frame >= len(self._gt_T):
+            return None
+        return self._gt_T[frame]
+
+
+def _log_ground_truth(log: Any) -> np.ndarray | None:
+    """``(N, 4, 4)`` ground-truth poses of a run log's frames, or ``None``.
+
+    Uses ``RunLog.ground_truth_trajectory()`` when the reader offers it, else the reader's
+    index of ``/ground_truth/poses`` (decoding every frame through ``state_at`` would take
+    seconds on long logs)."""
+    n = int(log.num_frames)
+    fn = getattr(log, "ground_truth_trajectory", None)
+    if callable(fn):
+        out = fn()
+        if out is None:
+            return None
+        T = out[1] if isinstance(out, tuple) else out
+        return np.asarray(T, dtype=float).reshape(-1, 4, 4)[:n]
+    gt = getattr(getattr(log, "_ix", None), "gt_poses", None)
+    if not isinstance(gt, dict):
+        return None
+    if n == 0 or any(t not in gt for t in range(n)):
+        return None
+    return _T_from_pose7(np.array([np.asarray(gt[t], dtype=float)[:7] for t in range(n)]))
+
+
+def _log_sensor(log: Any) -> SensorModel | None:
+    sensor = getattr(log, "sensor", None)
+    if isinstance(sensor, SensorModel):
+        return sensor
+    try:
+        import json
+
+        from bpda_slam.datasets.scenario import METADATA_NAME
+
+        raw = log.metadata.get(METADATA_NAME, {}).get("sensor")
+        if not raw:
+            return None
+        s = json.loads(raw)
+        return SensorModel(
+            float(s["max_range"]),
+            float(s.get("horizontal_fov_deg", 360.0)),
+            float(s.get("vertical_fov_deg", 180.0)),
+        )
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+
+
+SCAN_BACKOFF_S = 0.2
+"""The background index scan pauses between frames while frames were drawn this recently."""
+COUNT_SAMPLES = 400
+"""Frames at which a log's landmark counts are sampled for the plot."""
+
+
+class LogRun:
+    """:class:`RunModel` over a run log (:func:`bpda_slam.datasets.runlog.open_log`).
+
+    Opening is quick; a background thread then reads every frame's association records once
+    to fill the :class:`RunIndex` (``index_progress`` goes from 0 to 1) and samples landmark
+    counts for the plots. All access to the log goes through one lock (the reader's chunk
+    cache is not thread-safe).
+    """
+
+    def __init__(self, path: str | Path, *, background: bool = True) -> None:
+        from bpda_slam.datasets.runlog import open_log
+
+        self.path = Path(path)
+        self._log = open_log(self.path)
+        self._lock = threading.RLock()
+        log = self._log
+        self.label = f"{log.strategy or 'run'} on {log.dataset_name or self.path.stem}"
+        self.class_names = tuple(log.class_names)
+        self.config: dict[str, Any] = dict(log.config)
+        self.strategy = str(log.strategy)
+        self.inputs = LogInputs(log, self._lock)
+        self.index = _new_index(self.config)
+        self.truncated: str | None = getattr(log, "truncated", None)
+        self._metrics: dict[str, Any] | None = log.metrics
+        self._n = int(log.num_frames)
+        self._views: OrderedDict[int, FrameView] = OrderedDict()
+        self._version = 0
+        self._count_frames = np.zeros(0)
+        self._confirmed = np.zeros(0)
+        self._tentative = np.zeros(0)
+        self._online = np.asarray(log.online_trajectory)[:, :3, 3] if self._n else np.zeros((0, 3))
+        self.index_progress = 0.0
+        self._last_access = 0.0
+        self.listeners: list[Callable[[], None]] = []
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if background:
+            self._thread = threading.Thread(
+                target=self._scan, name="bpda-logrun-index", daemon=True
+            )
+            self._thread.start()
+        else:
+            self._scan()
+
+    # -- background indexing ----------------------------------------------------------------
+
+    def _scan(self) -> None:
+        n = self._n
+        try:
+            step = max(1, n // 100)
+            rows: list[tuple[Any, ...]] = []
+            for t in range(n):
+                if self._closed:
+                    return
+                if time.monotonic() - self._last_access < SCAN_BACKOFF_S:
+                    time.sleep(0.005)  # a browser is scrubbing: let it have the CPU
+                with self._lock:
+                    recs = self._log.associations_at(t)
+                self.index.add_frame(t, recs)
+                rows.extend(
+                    (r.frame, r.index, r.landmark, r.decision, r.gt_landmark, r.has_gt)
+                    for r in recs
+                )
+                if t % step == 0 or t == n - 1:
+                    self.index_progress = (t + 1) / max(n, 1)
+            self.index_progress = 1.0
+            samples = np.unique(np.linspace(0, n - 1, min(n, COUNT_SAMPLES)).astype(int))
+            conf, tent = [], []
+            for t in samples.tolist():
+                if self._closed:
+                    return
+                if time.monotonic() - self._last_access < SCAN_BACKOFF_S:
+                    time.sleep(0.005)
+                with self._lock:
+                    lms = self._log.landmarks_at(t)
+                conf.append(sum(s.status is LandmarkStatus.CONFIRMED for s in lms.values()))
+                tent.append(sum(s.status is LandmarkStatus.TENTATIVE for s in lms.values()))
+            self._count_frames = samples.astype(float)
+            self._confirmed = np.asarray(conf, dtype=float)
+            self._tentative = np.asarray(tent, dtype=float)
+            if self._metrics is None:
+                self._metrics = self._compute_metrics(rows)
+        finally:
+            self._version += 1
+            for fn in list(self.listeners):
+                fn()
+
+    def _compute_metrics(self, rows: list[tuple[Any, ...]]) -> dict[str, Any] | None:
+        """Metrics of a log written without them (DESIGN.md §5), from its converged result."""
+        from .evaluation import metrics_from_log
+
+        try:
+            with self._lock:
+                return metrics_from_log(self._log, self.inputs, self.config, rows)  # type: ignore[arg-type]
+        except Exception:
+            return None
+
+    def wait_indexed(self, timeout: float | None = None) -> bool:
+        """Block until the background index is complete (tests, benchmarks)."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+            return not self._thread.is_alive()
+        return True
+
+    # -- model protocol ---------------------------------------------------------------------
+
+    @property
+    def total_frames(self) -> int:
+        return self._n
+
+    @property
+    def finished(self) -> bool:
+        return True
+
+    @property
+    def version(self) -> int:
+        return self._version
+
+    @property
+    def metrics(self) -> dict[str, Any] | None:
+        return self._metrics
+
+    def num_frames(self) -> int:
+        return self._n
+
+    def frame_view(self, frame: int) -> FrameView:
+        t, s = _clamp_frame(self, frame)
+        self._last_access = time.monotonic()
+        with self._lock:
+            view = self._views.get(s)
+            if view is not None:
+                self._views.move_to_end(s)
+                return view
+            frames, poses = self._log.trajectory_at(s)
+            lms = self._log.landmarks_at(s)
+            recs = self._log.associations_at(s)
+            stamp = float(self._log.stamps[s])
+        hit = np.flatnonzero(frames == s)
+        T = poses[hit[0]] if len(hit) else poses[-1]
+        view = FrameView(
+            t,
+            s,
+            stamp,
+            np.asarray(frames),
+            np.asarray(poses)[:, :3, 3],
+            T,
+            lms,
+            tuple(recs),
+            self.inputs.ground_truth_pose(s),
+        )
+        with self._lock:
+            self._views[s] = view
+            if len(self._views) > VIEW_CACHE:
+                self._views.popitem(last=False)
+        return view
+
+    def ambiguous_frames(self) -> list[int]:
+        return list(self._log.ambiguous_frames)
+
+    def tempered_frames(self) -> list[int]:
+        return list(self._log.tempered_frames)
+
+    def online_positions(self) -> np.ndarray:
+        return self._online
+
+    def series(self) -> FrameSeries:
+        k = self.index.frames_indexed
+        frames = np.arange(self._n)
+        ent_max = np.full(self._n, np.nan)
+        ent_mean = np.full(self._n, np.nan)
+        ent_max[:k] = self.index.entropy_max[:k]
+        ent_mean[:k] = self.index.entropy_mean[:k]
+        seen = None
+        if self.index.has_detection_gt and len(self._count_frames):
+            gs = np.asarray(self.index.gt_seen, dtype=float)
+            seen = gs[np.minimum(self._count_frames.astype(int), len(gs) - 1)]
+        return _series(
+            self.inputs,
+            frames,
+            self._online,
+            ent_max,
+            ent_mean,
+            self._count_frames,
+            self._confirmed,
+            self._tentative,
+            seen,
+        )
+
+    def timings(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self._log.frontend_ms), np.asarray(self._log.backend_ms)
+
+    def close(self) -> None:
+        self._closed = True
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(5.0)
+        with self._lock:
+            self._log.close()
