@@ -41,6 +41,18 @@ def _load_builtin_families() -> None:
         from .sim import presets
 
         register_family("sim", presets.open_preset, presets.list_presets)
+    if "victoria-park" not in _FAMILIES:
+        from . import victoria_park
+
+        register_family(
+            victoria_park.NAME, victoria_park.open_victoria_park, victoria_park.list_victoria_park
+        )
+    if "kitti00-stereo" not in _FAMILIES:
+        from . import kitti_stereo
+
+        register_family(
+            kitti_stereo.NAME, kitti_stereo.open_kitti_stereo, kitti_stereo.list_kitti_stereo
+        )
 
 
 def parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
