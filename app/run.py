@@ -17,7 +17,7 @@ import numpy as np
 from bpda_slam.core.config import Config, Strategy, apply_overrides, load_config_file
 from bpda_slam.core.estimator import Estimator
 from bpda_slam.core.geometry import T_from_quat, quat_from_T
-from bpda_slam.core.metrics import evaluate
+from bpda_slam.core.metrics import evaluate_run
 from bpda_slam.core.pipeline import run_pipeline
 from bpda_slam.core.types import Dataset, RunSummary, Sink
 from bpda_slam.datasets.registry import open_dataset
@@ -65,44 +65,7 @@ def build_config(
 
 def compute_metrics(dataset: Dataset, summary: RunSummary, config: Config) -> dict[str, Any]:
     """DESIGN.md §5 metrics of a finished run against the data set's ground truth."""
-    by_index = {f.index: f for f in dataset}
-    gt_T = None
-    if all(by_index[int(i)].T_world_body_gt is not None for i in summary.frames):
-        gt_T = np.stack([by_index[int(i)].T_world_body_gt for i in summary.frames])
-    gt_lm = dataset.ground_truth_landmarks
-    detection_gt = None
-    if any(d.has_gt for f in dataset for d in f.detections):
-        detection_gt = {
-            (f.index, i): d.gt_landmark
-            for f in dataset
-            for i, d in enumerate(f.detections)
-            if d.has_gt
-        }
-    lms = summary.landmarks
-    return evaluate(
-        est_T=summary.trajectory,
-        gt_T=gt_T,
-        est_landmark_ids=np.array([lm.id for lm in lms], dtype=np.int64),
-        est_landmark_pos=np.array([lm.mean for lm in lms]).reshape(-1, 3),
-        est_landmark_class=np.array(
-            [int(np.argmax(lm.class_counts)) for lm in lms], dtype=np.int64
-        ),
-        gt_landmark_ids=None if gt_lm is None else np.array([g.id for g in gt_lm], dtype=np.int64),
-        gt_landmark_pos=None
-        if gt_lm is None
-        else np.array([g.position for g in gt_lm]).reshape(-1, 3),
-        gt_landmark_class=None
-        if gt_lm is None
-        else np.array([g.class_index for g in gt_lm], dtype=np.int64),
-        assignments=summary.associations,
-        detection_gt=detection_gt,
-        match_radius=config.metrics.match_radius,
-        frontend_ms=summary.frontend_ms,
-        backend_ms=summary.backend_ms,
-        runtime_s=summary.runtime_s,
-        skipped_detections=summary.skipped_detections,
-        trajectory_label="converged",
-    )
+    return evaluate_run(dataset, summary, config.metrics.match_radius)
 
 
 def run(
@@ -129,8 +92,6 @@ def run(
     try:
         summary = run_pipeline(ds, estimator, sinks, should_stop=should_stop)
         metrics = compute_metrics(ds, summary, config)
-        metrics["backend_recoveries"] = summary.backend_recoveries
-        metrics.update({f"{k}_decisions": v for k, v in summary.extra.get("counts", {}).items()})
         if writer is not None:
             writer.write_metrics(metrics)
     finally:

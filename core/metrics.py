@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
@@ -33,6 +34,8 @@ from scipy.sparse.csgraph import (
     min_weight_full_bipartite_matching,
 )
 from scipy.spatial import cKDTree
+
+from .types import Dataset, RunSummary
 
 DetectionKey = tuple[int, int]
 """A detection's identity: ``(frame, index in its frame's /detections list)`` (DESIGN.md §6)."""
@@ -659,3 +662,51 @@ def evaluate(
         "trajectory": str(trajectory_label),
     }
     return report
+
+
+def evaluate_run(dataset: Dataset, summary: RunSummary, match_radius: float) -> dict[str, Any]:
+    """Every DESIGN.md §5 metric of a finished run against its data set's ground truth, plus
+    ``backend_recoveries`` and the decision counts (``<kind>_decisions``). Detections are keyed
+    by their source index (``Detection.source_index``) like the export's associations. The
+    one composition used by the CLI, the viewer and the benchmark."""
+    by_index = {f.index: f for f in dataset}
+    gt_T = None
+    if all(by_index[int(i)].T_world_body_gt is not None for i in summary.frames):
+        gt_T = np.stack([by_index[int(i)].T_world_body_gt for i in summary.frames])
+    gt_lm = dataset.ground_truth_landmarks
+    detection_gt = None
+    if any(d.has_gt for f in dataset for d in f.detections):
+        detection_gt = {
+            (f.index, i if d.source_index is None else d.source_index): d.gt_landmark
+            for f in dataset
+            for i, d in enumerate(f.detections)
+            if d.has_gt
+        }
+    lms = summary.landmarks
+    metrics = evaluate(
+        est_T=summary.trajectory,
+        gt_T=gt_T,
+        est_landmark_ids=np.array([lm.id for lm in lms], dtype=np.int64),
+        est_landmark_pos=np.array([lm.mean for lm in lms]).reshape(-1, 3),
+        est_landmark_class=np.array(
+            [int(np.argmax(lm.class_counts)) for lm in lms], dtype=np.int64
+        ),
+        gt_landmark_ids=None if gt_lm is None else np.array([g.id for g in gt_lm], dtype=np.int64),
+        gt_landmark_pos=None
+        if gt_lm is None
+        else np.array([g.position for g in gt_lm]).reshape(-1, 3),
+        gt_landmark_class=None
+        if gt_lm is None
+        else np.array([g.class_index for g in gt_lm], dtype=np.int64),
+        assignments=summary.associations,
+        detection_gt=detection_gt,
+        match_radius=match_radius,
+        frontend_ms=summary.frontend_ms,
+        backend_ms=summary.backend_ms,
+        runtime_s=summary.runtime_s,
+        skipped_detections=summary.skipped_detections,
+        trajectory_label="converged",
+    )
+    metrics["backend_recoveries"] = summary.backend_recoveries
+    metrics.update({f"{k}_decisions": v for k, v in summary.extra.get("counts", {}).items()})
+    return metrics
