@@ -1251,15 +1251,15 @@ class _DatasetInfo:
 
 class _WriterProcess:
     """The encoder in a child interpreter fed through its stdin with length-prefixed pickled
-    commands. A feeder thread does the writing, so the pipeline only pickles; at most
-    :data:`MAX_BACKLOG` commands wait. When the caller dies (even by SIGKILL) the child sees
-    the end of its input and finishes the file with what it received."""
+    commands, written synchronously: the pipeline pickles and writes into the pipe, and only
+    waits when the pipe is full (the child is behind). When the caller dies (even by SIGKILL)
+    the child reads what is in the pipe, sees the end of its input and finishes the file with
+    every step it was handed. :data:`MAX_BACKLOG` bounds, in the tests, how many steps the
+    child may hold unwritten when both processes are killed."""
 
     def __init__(self, path: Path, params: dict[str, Any]) -> None:
-        import queue
         import subprocess
         import tempfile
-        import threading
 
         self.path = path
         self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 - closed in close()
@@ -1272,10 +1272,7 @@ class _WriterProcess:
         self.pid = self._proc.pid
         assert self._proc.stdin is not None
         self._write(self._proc.stdin, pickle.dumps((str(path), params)))
-        self._queue: queue.Queue[bytes | None] = queue.Queue(maxsize=MAX_BACKLOG)
         self._broken: BaseException | None = None
-        self._feeder = threading.Thread(target=self._feed, name="bpda-runlog-feeder", daemon=True)
-        self._feeder.start()
         self._ready = False
 
     @staticmethod
@@ -1283,21 +1280,6 @@ class _WriterProcess:
         stream.write(_LENGTH.pack(len(data)))
         stream.write(data)
         stream.flush()
-
-    def _feed(self) -> None:
-        stdin = self._proc.stdin
-        assert stdin is not None
-        while True:
-            data = self._queue.get()
-            if data is None:
-                break
-            if self._broken is None:
-                try:
-                    self._write(stdin, data)
-                except OSError as exc:  # the child is gone; keep draining the queue
-                    self._broken = exc
-        with contextlib.suppress(OSError):
-            stdin.close()
 
     def _failure(self) -> RunLogError:
         self._stderr.seek(0)
@@ -1318,12 +1300,20 @@ class _WriterProcess:
     def send(self, command: tuple[Any, ...]) -> None:
         if self._broken is not None or self._proc.poll() is not None:
             raise self._failure()
-        self._queue.put(pickle.dumps(command, protocol=pickle.HIGHEST_PROTOCOL))
+        # written synchronously: once send() returns the step is in the pipe, so the writer
+        # process still gets it if this process is killed (a full pipe is the backpressure)
+        assert self._proc.stdin is not None
+        try:
+            self._write(self._proc.stdin, pickle.dumps(command, protocol=pickle.HIGHEST_PROTOCOL))
+        except OSError as exc:
+            self._broken = exc
+            raise self._failure() from exc
 
     def close(self, timeout: float = 600.0) -> None:
         """Send the end of input and wait until the child has finished the file."""
-        self._queue.put(None)
-        self._feeder.join()
+        if self._proc.stdin is not None:
+            with contextlib.suppress(OSError):
+                self._proc.stdin.close()
         try:
             status = self._proc.wait(timeout=timeout)
         except Exception:
