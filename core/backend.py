@@ -45,7 +45,12 @@ landmark). A long open trajectory is a real case with GTSAM's default Cholesky
 factorisation: an odometry-only chain of 5,000 poses is reported "nearly indeterminate" in
 one batch (~3,400 incrementally), and a 2,000-frame corridor with landmarks needed 45
 recoveries from frame 754 on. iSAM2 with QR factorisation solved all of these without one,
-at the same speed here, so QR is this back-end's default (``factorization``).
+but QR costs about four times as much per update as Cholesky on a revisiting indoor map
+(measured on ``sim:office``: 27 ms against 7 ms mean update). So the default
+``factorization="AUTO"`` factorises with Cholesky and, the first time GTSAM reports an
+indeterminate system, rebuilds iSAM2 with QR from the registry (no prior added) and keeps QR
+for the rest of the run (``qr_fallbacks`` counts it); weak priors are the next step only if
+QR fails too. ``"CHOLESKY"`` and ``"QR"`` fix one factorisation for the whole run.
 """
 
 from __future__ import annotations
@@ -139,8 +144,9 @@ class Backend:
     (coupled/decoupled/adaptive) is the caller's decision per factor:
     ``add_semantic_factor(..., decouple_pose=...)``. ``linearize_in_python`` chooses how
     semantic factors reach iSAM2 (module docstring); ``factorization`` is iSAM2's:
-    ``"QR"`` (default here) or GTSAM's default ``"CHOLESKY"``, which reports long,
-    well-posed pose chains as "nearly indeterminate" (module docstring).
+    ``"AUTO"`` (default: Cholesky, QR from the first indeterminate system on), ``"QR"`` or
+    ``"CHOLESKY"`` (which reports long, well-posed pose chains as "nearly indeterminate",
+    module docstring).
 
     Typical use, once per frame: :meth:`add_pose`, :meth:`add_landmark` for births,
     :meth:`add_semantic_factor` per associated detection, :meth:`remove_landmark` for
@@ -162,7 +168,7 @@ class Backend:
         recovery_prior_sigma: float = 10.0,
         max_recovery_attempts: int = 10,
         linearize_in_python: bool = True,
-        factorization: str = "QR",
+        factorization: str = "AUTO",
     ) -> None:
         self.null_sigma_scale = float(null_sigma_scale)
         self.null_weight_floor = float(null_weight_floor)
@@ -176,10 +182,14 @@ class Backend:
         self._prior_noise = gtsam.noiseModel.Diagonal.Sigmas(
             np.array([prior_sigma_rot] * 3 + [prior_sigma_trans] * 3, dtype=float)
         )
-        if factorization not in ("CHOLESKY", "QR"):
-            raise BackendError(f"factorization must be CHOLESKY or QR, got {factorization!r}")
+        if factorization not in ("AUTO", "CHOLESKY", "QR"):
+            raise BackendError(
+                f"factorization must be AUTO, CHOLESKY or QR, got {factorization!r}"
+            )
+        self._fallback_to_qr = factorization == "AUTO"
+        self.factorization = "CHOLESKY" if factorization == "AUTO" else factorization
         self._params = gtsam.ISAM2Params()
-        self._params.setFactorization(factorization)
+        self._params.setFactorization(self.factorization)
         self._params.setRelinearizeThreshold(self.relinearize_threshold)
         self._params.relinearizeSkip = self.relinearize_skip
         self._isam = gtsam.ISAM2(self._params)
@@ -204,6 +214,7 @@ class Backend:
         self._isam_updates = 0  # updates of the current iSAM2 object (its relinearize_skip)
 
         self.recoveries = 0
+        self.qr_fallbacks = 0  # AUTO: Cholesky found the system indeterminate, QR took over
         self.recovery_events: list[RecoveryEvent] = []
         self.update_ms: list[float] = []
         self.relinearized: list[int] = []  # semantic factors re-linearised per update
@@ -222,6 +233,7 @@ class Backend:
             final_max_iterations=config.final_max_iterations,
             final_tolerance=config.final_tolerance,
             recovery_prior_sigma=config.recovery_prior_sigma,
+            factorization=config.factorization,
         )
 
     # ------------------------------------------------------------------ inspection
@@ -805,7 +817,8 @@ class Backend:
             self._entries[h].index = int(index)
 
     def _recover(self, exc: RuntimeError, new_values: gtsam.Values, new_handles: list[int]) -> None:
-        """Weak priors on the indeterminate variables, then rebuild iSAM2 from the registry."""
+        """Rebuild iSAM2 from the registry: with QR first when ``AUTO`` still factorises with
+        Cholesky, then (or else) with weak priors on the indeterminate variables."""
         theta = self._isam.getLinearizationPoint()
         values = gtsam.Values()
         for key in self._isam_count:
@@ -816,6 +829,20 @@ class Backend:
                 values.insert(key, source.atPoint3(key))
             else:
                 values.insert(key, source.atPose3(key))
+        if self._fallback_to_qr and self.factorization == "CHOLESKY":
+            self.factorization = "QR"
+            self._params.setFactorization("QR")
+            self.qr_fallbacks += 1
+            try:
+                self._rebuild(values)
+            except RuntimeError as again:
+                if not _is_indeterminate(again):
+                    raise BackendError(
+                        f"iSAM2 rebuild failed at frame {self._last_frame()}: {_short(str(again))}"
+                    ) from again
+                exc = again
+            else:
+                return
         given: set[int] = set()
         for _ in range(self.max_recovery_attempts):
             diagnosis = self._diagnose(exc, values, new_handles, given, list(new_values.keys()))

@@ -8,7 +8,7 @@ resolved configuration written into every run log and export.
 from __future__ import annotations
 
 import enum
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -90,6 +90,10 @@ class BackendConfig(_Section):
     final_max_iterations: int = Field(20, ge=0)
     final_tolerance: float = Field(1e-5, gt=0, description="m/rad change that ends iteration")
     recovery_prior_sigma: float = Field(10.0, gt=0, description="weak prior used on recovery")
+    factorization: Literal["AUTO", "CHOLESKY", "QR"] = Field(
+        "AUTO",
+        description="iSAM2 factorisation; AUTO: Cholesky, QR from the first indeterminate system",
+    )
 
 
 class MetricsConfig(_Section):

@@ -430,5 +430,8 @@ class Estimator:
             backend_recoveries=self.backend.recoveries,
             runtime_s=runtime,
             config=self.config.resolved(),
-            extra={"counts": dict(self.counts), "strategy": self.strategy.name},
+            extra={
+                "counts": {**self.counts, "qr_fallbacks": self.backend.qr_fallbacks},
+                "strategy": self.strategy.name,
+            },
         )

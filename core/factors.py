@@ -184,12 +184,10 @@ class MaxMixtureFactor:
     """
 
     __slots__ = (
-        "_W",
         "_decouple",
         "_extra",
         "_lkeys",
         "_scalars",
-        "_slot",
         "_xkey",
         "_z",
         "_z_tuple",
@@ -212,31 +210,51 @@ class MaxMixtureFactor:
             raise FactorError(f"frame {frame}: measurement z must be a finite (3,) vector")
         if not components:
             raise FactorError(f"frame {frame}: a max-mixture factor needs at least one component")
-        checked = [_check_component(k, MixtureComponent(*c)) for k, c in enumerate(components)]
+        # Components usually share one covariance object (every candidate gets the detection's
+        # R): check and factorise each distinct object once.
+        # (the entry keeps R itself alive, so its id cannot be reused within this loop)
+        factored: dict[int, tuple[np.ndarray, tuple[float, ...], float, object]] = {}
+        comps: list[MixtureComponent] = []
         landmarks: list[int] = []
-        slot = np.empty(len(checked), dtype=np.intp)
-        for k, (j, _, _) in enumerate(checked):
+        scalars: list[tuple] = []
+        c_list: list[float] = []
+        for k, comp in enumerate(components):
+            j, w, R = comp
+            entry = factored.get(id(R))
+            if entry is None:
+                _, _, Rm = _check_component(k, MixtureComponent(j, 1.0, R))
+                try:
+                    l00, l10, l11, l20, l21, l22 = _cholesky3(Rm)
+                except FactorError as exc:
+                    raise FactorError(f"frame {frame}: {exc}") from exc
+                w00, w11, w22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+                w10 = -l10 * w00 / l11
+                w21 = -l21 * w11 / l22
+                w20 = -(l20 * w00 + l21 * w10) / l22
+                half_logdet = 1.5 * _LOG_2PI + math.log(l00 * l11 * l22)
+                entry = (Rm, (w00, w10, w11, w20, w21, w22), half_logdet, R)
+                factored[id(R)] = entry
+            Rm, wl, half_logdet, _ = entry
+            w = float(w)
+            if not (math.isfinite(w) and w > 0.0):
+                raise FactorError(f"component {k} (landmark {j}): weight must be > 0, got {w}")
+            j = int(j)
             if j not in landmarks:
                 landmarks.append(j)
-            slot[k] = landmarks.index(j)
-        try:
-            W = np.stack([whitening(R) for _, _, R in checked])
-            c = np.array([component_constant(w, R) for _, w, R in checked])
-        except FactorError as exc:
-            raise FactorError(f"frame {frame}: {exc}") from exc
+            c_k = -math.log(w) + half_logdet
+            comps.append(MixtureComponent(j, w, Rm))
+            scalars.append((landmarks.index(j), *wl, c_k))
+            c_list.append(c_k)
+        c = np.array(c_list)
+        c_min = min(c_list)
         self.frame = int(frame)
-        self.components = tuple(MixtureComponent(j, w, R) for j, w, R in checked)
+        self.components = tuple(comps)
         self.landmarks = tuple(landmarks)
         self.c = c
         self._z = z
         self._z_tuple = tuple(z.tolist())
-        self._W = W
-        self._slot = slot
-        self._extra = tuple(np.sqrt(2.0 * (c - c.min())).tolist())
-        self._scalars = tuple(
-            (int(slot[k]), *(float(W[k, i, j]) for i, j in _LOWER), float(c[k]))
-            for k in range(len(checked))
-        )
+        self._extra = tuple(math.sqrt(2.0 * (ck - c_min)) for ck in c_list)
+        self._scalars = tuple(scalars)
         self._decouple = bool(decouple_pose)
         self._xkey = X(self.frame)
         self._lkeys = tuple(L(j) for j in landmarks)

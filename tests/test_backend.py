@@ -347,7 +347,7 @@ def _add_losing_alternative(backend: Backend, problem: Problem, t: int):
 def test_zero_jacobian_landmark_recovers_with_custom_factors_in_isam2(factorization: str) -> None:
     """With the CustomFactor itself in iSAM2, a landmark whose only factor never lets it win
     has an all-zero Jacobian: GTSAM raises 'Indeterminate linear system ... near variable'
-    (with QR, the default, from the back-substitution after the update; with Cholesky from
+    (with QR from the back-substitution after the update; with Cholesky from
     the update itself). The back-end adds a weak prior on it, rebuilds iSAM2 (the failed
     object has lost part of its Bayes tree, or holds factors at slots it never reported) and
     carries on."""
@@ -409,10 +409,38 @@ def test_python_linearization_keeps_a_losing_landmark_out_of_isam2() -> None:
     assert 20 in backend.landmark_ids()
 
 
+def test_auto_factorization_falls_back_to_qr_without_a_prior() -> None:
+    """The depthless detection of the next test with the default ``AUTO``: Cholesky reports
+    the system nearly indeterminate, the back-end rebuilds iSAM2 with QR (no weak prior, no
+    recovery event), keeps QR, and the estimate equals a QR-only back-end's."""
+    problem = square_problem(seed=9)
+    backends = {"auto": Backend(), "qr": Backend(factorization="QR")}
+    p30 = np.array([1.0, 1.0, 1.0])
+    R_ray = np.diag([1e-4, 1e-4, 1e8])
+    for backend in backends.values():
+        feed(backend, problem, range(4))
+        backend.add_landmark(30, p30 + 0.2)
+        z = transform_points(T_inv(problem.T_dr[3]), p30)
+        backend.add_semantic_factor(3, 50, z, R_ray, [(30, 0.9)], 0.1)
+        backend.update()
+    auto = backends["auto"]
+    assert auto.factorization == "QR" and auto.qr_fallbacks == 1
+    assert auto.recoveries == 0 and not auto.recovery_events
+    assert backends["qr"].qr_fallbacks == 0
+    assert auto.isam.getFactorsUnsafe().nrFactors() == auto.num_factors()
+    for backend in backends.values():
+        feed(backend, problem, range(4, len(problem.T_gt)))
+        backend.finalize()
+    np.testing.assert_allclose(
+        auto.landmark(30), backends["qr"].landmark(30), atol=1e-6
+    )
+    np.testing.assert_allclose(auto.trajectory()[1], backends["qr"].trajectory()[1], atol=1e-6)
+
+
 def test_nearly_indeterminate_update_recovers_and_run_continues() -> None:
     """A detection without depth (10 km standard deviation along the ray, 1 cm across) is a
     landmark's only factor: iSAM2 with Cholesky factorisation reports the system as nearly
-    indeterminate (QR, the default, solves it). The back-end puts a weak prior on the
+    indeterminate (QR solves it). The back-end puts a weak prior on the
     landmark, rebuilds iSAM2 and the run goes on."""
     problem = square_problem(seed=9)
     backend = Backend(recovery_prior_sigma=10.0, factorization="CHOLESKY")
@@ -567,8 +595,10 @@ def test_winner_switches_online_when_the_estimate_moves_away(python: bool) -> No
 def test_cholesky_factorization_gives_the_same_solution() -> None:
     problem = square_problem(seed=10)
     chol = run_backend(problem, Backend(factorization="CHOLESKY"))
-    qr = run_backend(problem, Backend())  # QR
+    qr = run_backend(problem, Backend(factorization="QR"))
+    auto = run_backend(problem, Backend())  # AUTO: Cholesky while it works
     assert max_deviation(chol, qr) < 1e-6
+    assert max_deviation(auto, qr) < 1e-6
     with pytest.raises(BackendError, match="factorization"):
         Backend(factorization="LU")
 
