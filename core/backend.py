@@ -427,6 +427,43 @@ class Backend:
         self._removed_since_update.add(j)
         return rejected
 
+    def merge_landmark(self, j: int, into: int) -> None:
+        """Replace ``L(j)`` by ``L(into)`` in every factor and remove ``L(j)`` (a landmark merge).
+
+        Each semantic factor that refers to ``j`` is rebuilt with ``into`` in its place; when
+        both were components, one remains with the sum of their weights (capped at 1), in the
+        position of the first. Recovery priors on ``L(j)`` go with it. Takes effect at the next
+        :meth:`update`.
+        """
+        j, into = int(j), int(into)
+        for k in (j, into):
+            if k not in self._landmarks_known:
+                raise BackendError(f"landmark {k} does not exist")
+        if j == into:
+            raise BackendError(f"cannot merge landmark {j} into itself")
+        for handle in sorted(self._refs.get(L(j), ())):
+            spec = self._entries[handle].semantic
+            self._unregister(handle)
+            if spec is None:  # a recovery prior on L(j)
+                continue
+            weights: dict[int, float] = {}
+            for lm, w in spec.candidates:
+                lm = into if lm == j else lm
+                weights[lm] = min(1.0, weights.get(lm, 0.0) + w)
+            new = self._build(
+                spec.frame,
+                spec.detection_index,
+                spec.z,
+                spec.R,
+                tuple(weights.items()),
+                spec.null_weight,
+                spec.decouple_pose,
+            )
+            self._register(self._semantic_entry(new), handle)
+        self._landmarks_known.discard(j)
+        self._landmark_hold.pop(j, None)
+        self._removed_since_update.add(j)
+
     # ------------------------------------------------------------------ solving
     def update(self) -> float:
         """Submit what was added, removed or needs re-linearising since the last update;

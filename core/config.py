@@ -68,10 +68,22 @@ class TemperingConfig(_Section):
 
 
 class LandmarkConfig(_Section):
-    """Confirmation of landmarks (DESIGN.md §2.7)."""
+    """Confirmation (DESIGN.md §2.7) and merging (§6 "after any merges") of landmarks."""
 
     min_observations: float = Field(3.0, gt=0)
     tentative_timeout: int = Field(10, ge=1)
+    merge: bool = Field(
+        True,
+        description="merge two landmarks that pass each other's joint gate and were (almost) "
+        "never observed in the same frame; every strategy but the oracle",
+    )
+    merge_max_coobserved: float = Field(
+        0.1,
+        ge=0,
+        le=1,
+        description="largest fraction of the smaller landmark's frames in which both were "
+        "observed that still allows a merge",
+    )
 
 
 class BackendConfig(_Section):

@@ -85,7 +85,7 @@ class Estimator:
         self._traj = np.zeros((0, 4, 4))
         self._t_start: float | None = None
         self._frame_gates: list[GateResult] = []
-        self.counts = {"ambiguous": 0, "tempered": 0, "births": 0, "discarded": 0}
+        self.counts = {"ambiguous": 0, "tempered": 0, "births": 0, "discarded": 0, "merged": 0}
 
     # ------------------------------------------------------------------ gate
     def _gate(self, det: DetectionInput, exclude: set[int], only: int | None = None) -> GateResult:
@@ -166,7 +166,9 @@ class Estimator:
         records = [self._apply(frame.index, h, changed) for h in hyps]
         self.map.flush()
         changed.update(self.map.confirm_ready())
+        merged = self._merge(changed)
         removed, rejected = self._expire(frame.index, T_pred)
+        removed = merged + removed
         t1 = time.perf_counter()
 
         self.backend.update()
@@ -361,6 +363,54 @@ class Estimator:
             gt_landmark=h.det.gt_landmark,
             has_gt=h.det.has_gt,
         )
+
+    def _merge(self, changed: set[int]) -> list[int]:
+        """Merge duplicates among the landmarks updated this frame (DESIGN.md §6 "after any
+        merges"): ``j`` and a neighbour ``k`` are one object when each passes the other's
+        joint gate of §2.1 (``D2 = d^T (Sigma_j + Sigma_k)^-1 d`` within the chi-square gate,
+        ``pi_j . pi_k`` at least ``semantic_gate``) and they were observed together in at most
+        ``merge_max_coobserved`` of the smaller one's frames (one object appears once per
+        frame, §2.6, so co-observed landmarks are distinct objects). The landmark with the
+        smaller soft count is folded into the other. Returns the ids merged away."""
+        cfg = self.config
+        if not cfg.landmarks.merge or self._oracle or not changed:
+            return []
+        m = self.map
+        a = m.a
+        sem_gate = cfg.frontend.semantic_gate
+        radius = float(np.sqrt(self.d2_max * 2.0 * m.max_covariance_eig))
+        gone: list[int] = []
+        for j in sorted(changed):
+            if j in gone or not m.is_active(j):
+                continue
+            for k in m.index.query_ball(m.mean[j], radius):
+                k = int(k)
+                if k == j or not m.is_active(k):
+                    continue
+                d = m.mean[j] - m.mean[k]
+                if float(d @ np.linalg.solve(m.cov[j] + m.cov[k], d)) > self.d2_max:
+                    continue
+                if float(a[j] @ a[k]) / float(a[j].sum() * a[k].sum()) < sem_gate:
+                    continue
+                fj = {f for f, _ in self._by_landmark.get(j, ())}
+                fk = {f for f, _ in self._by_landmark.get(k, ())}
+                both = len(fj & fk)
+                if both > cfg.landmarks.merge_max_coobserved * max(1, min(len(fj), len(fk))):
+                    continue
+                keep, lose = (j, k) if (m.n[j], -j) >= (m.n[k], -k) else (k, j)
+                m.merge(lose, keep)
+                m.flush()
+                self.backend.merge_landmark(lose, keep)
+                moved = self._by_landmark.pop(lose, [])
+                for key in moved:
+                    self.assignment[key] = keep
+                self._by_landmark.setdefault(keep, []).extend(moved)
+                self.counts["merged"] += 1
+                gone.append(lose)
+                changed.add(keep)
+                if lose == j:
+                    break
+        return gone
 
     def _expire(self, frame: int, T: np.ndarray) -> tuple[list[int], list[tuple[int, int]]]:
         """Discard tentative landmarks past their timeout (DESIGN.md §2.7)."""

@@ -187,6 +187,28 @@ class LandmarkMap:
         expired = ids[self.visible_frames[ids] > self.tentative_timeout]
         return [int(j) for j in expired if self.n[j] < self.min_observations - 1e-9]
 
+    def merge(self, j: int, into: int) -> None:
+        """Fold landmark ``j`` into ``into`` and discard ``j``: the information form adds
+        (both are sums of weighted detections, DESIGN.md §2.6), the Dirichlet counts add with
+        the prior ``a0`` counted once, soft counts add. ``into`` is confirmed once its count
+        reaches ``min_observations``; call :meth:`flush` before reading it."""
+        if j == into or not (self.is_active(j) and self.is_active(into)):
+            raise LandmarkError(f"cannot merge landmark {j} into {into}")
+        self.Lambda[into] += self.Lambda[j]
+        self.eta[into] += self.eta[j]
+        self.a[into] += self.a[j] - self.a0
+        self.n[into] += self.n[j]
+        self.last_seen[into] = max(self.last_seen[into], self.last_seen[j])
+        self.detections[into].extend(self.detections[j])
+        if self.status[into] == TENTATIVE and (
+            self.status[j] == CONFIRMED or self.n[into] >= self.min_observations - 1e-9
+        ):
+            self.status[into] = CONFIRMED
+            self._tentative.discard(into)
+        self._dirty.add(into)
+        self._dirty.discard(j)
+        self.discard(j)
+
     def discard(self, j: int) -> None:
         """Remove landmark ``j`` from the map (its id is never reused)."""
         self.status[j] = DISCARDED

@@ -622,3 +622,44 @@ def test_python_linearization_tracks_custom_factors_in_isam2_online() -> None:
     assert sum(py.relinearized) > 0  # relinearisation happened along the way
     assert worst_pose < 1e-6
     assert worst_landmark < 1e-3
+
+
+def test_merge_landmark_moves_every_factor_to_the_survivor() -> None:
+    """A duplicate of landmark 5 (id 9) takes half of 5's detections; merging 9 into 5 points
+    every factor at 5, folds a factor listing both into one component with the summed weight,
+    removes L(9), and gives the solution of the problem that never had the duplicate."""
+    problem = square_problem(seed=12)
+    backend = Backend()
+    reference = run_backend(problem, Backend())
+    obs5 = [o for o in problem.observations if o[2] == 5]
+    dup = {(t, i) for t, i, _, _ in obs5[1::2]}
+    both = obs5[1]
+    for t in range(len(problem.T_gt)):
+        backend.add_pose(t, problem.T_dr[t], problem.odometry[t])
+        for ft, i, j, z in problem.observations:
+            if ft != t:
+                continue
+            jj = 9 if (ft, i) in dup else j
+            if jj not in backend.landmark_ids():
+                backend.add_landmark(jj, transform_points(problem.T_dr[t], z))
+            comps = [(9, 0.6), (5, 0.3)] if (ft, i) == both[:2] else [(jj, 0.9)]
+            backend.add_semantic_factor(t, i, z, R_DET, comps, 0.1)
+        backend.update()
+    n_before = backend.num_factors()
+    backend.merge_landmark(9, 5)
+    assert 9 not in backend.landmark_ids()
+    backend.update()
+    assert not backend.isam.valueExists(L(9))
+    assert backend.num_factors() == n_before
+    merged = backend.semantic_factor(backend.detection_handles()[both[:2]])
+    assert len(merged.candidates) == 1
+    assert merged.candidates[0][0] == 5 and merged.candidates[0][1] == pytest.approx(0.9)
+    for key in dup:
+        spec = backend.semantic_factor(backend.detection_handles()[key])
+        assert spec.candidates[0][0] == 5 and L(9) not in spec.state.keys
+    backend.finalize()
+    assert max_deviation(backend, reference) < 1e-6
+    with pytest.raises(BackendError):
+        backend.merge_landmark(9, 5)
+    with pytest.raises(BackendError):
+        backend.merge_landmark(5, 5)

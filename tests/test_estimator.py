@@ -81,3 +81,21 @@ def test_frames_must_increase(small) -> None:
     est.step(small[0])
     with pytest.raises(EstimatorError, match="frames must increase"):
         est.step(small[0])
+
+
+def test_duplicate_landmarks_are_merged() -> None:
+    """On an aliased world, merging (the default) folds duplicates into one landmark: fewer
+    or equal duplicates and no worse association than without it, and the export points
+    every detection of a merged-away landmark at the survivor."""
+    ds = open_dataset("sim:aliased?frames=400&seed=2")
+    off = run(ds, build_config(strategy="bpda-gmm", overrides=["landmarks.merge=false"]))
+    on = run(ds, build_config(strategy="bpda-gmm"))
+    assert on.summary.extra["counts"]["merged"] > 0
+    assert off.summary.extra["counts"]["merged"] == 0
+    assert on.metrics["duplicate_landmarks"] <= off.metrics["duplicate_landmarks"]
+    assert on.metrics["association_accuracy"] >= off.metrics["association_accuracy"]
+    exp = export_dict(on.summary)
+    ids = {lm["id"] for lm in exp["landmarks"]}
+    assert all(a["landmark"] is None or a["landmark"] in ids for a in exp["associations"])
+    oracle = run(ds, build_config(strategy="oracle"))
+    assert oracle.summary.extra["counts"]["merged"] == 0

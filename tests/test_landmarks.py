@@ -61,3 +61,39 @@ def test_confirmation_and_timeout_with_visibility() -> None:
     m.update(behind, np.array([-2.0, 0, 0]), np.linalg.inv(R), s, 1.0, 5, 0)
     m.update(behind, np.array([-2.0, 0, 0]), np.linalg.inv(R), s, 1.0, 6, 0)
     assert m.confirm_ready() == [behind] and m.status[behind] == CONFIRMED
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n1=st.integers(1, 6), n2=st.integers(1, 6))
+def test_merge_equals_one_landmark_built_from_both(seed: int, n1: int, n2: int) -> None:
+    """Folding landmark B into A gives the landmark that all of A's and B's detections would
+    have built (information form, Dirichlet counts with a0 once, soft counts)."""
+    rng = np.random.default_rng(seed)
+    K = 3
+    m = LandmarkMap(K, a0=0.5, min_observations=3, tentative_timeout=10)
+    ref = LandmarkMap(K, a0=0.5, min_observations=3, tentative_timeout=10)
+    dets = [
+        (rng.normal(size=3), _spd(rng), rng.dirichlet(np.ones(K)), float(rng.uniform(0.05, 1)))
+        for _ in range(n1 + n2)
+    ]
+    a = m.birth(dets[0][0], dets[0][1], dets[0][2], 0, 0)
+    b = m.birth(dets[n1][0], dets[n1][1], dets[n1][2], 1, 0)
+    r = ref.birth(dets[0][0], dets[0][1], dets[0][2], 0, 0)
+    for i, (z, R, s, w) in enumerate(dets):
+        if i not in (0, n1):
+            m.update(a if i < n1 else b, z, np.linalg.inv(R), s, w, i, 1)
+        if i != 0:
+            ww = 1.0 if i == n1 else w
+            ref.update(r, z, np.linalg.inv(R), s, ww, i, 1)
+    m.flush()
+    ref.flush()
+    m.merge(b, a)
+    m.flush()
+    assert m.status[b] == DISCARDED and not m.is_active(b)
+    assert b not in set(m.index.query_ball(m.mean[a], 1e9).tolist())
+    np.testing.assert_allclose(m.mean[a], ref.mean[r], atol=1e-9)
+    np.testing.assert_allclose(m.cov[a], ref.cov[r], atol=1e-9)
+    np.testing.assert_allclose(m.a[a], ref.a[r], atol=1e-12)
+    assert np.isclose(m.n[a], ref.n[r])
+    assert (m.status[a] == CONFIRMED) == (ref.n[r] >= 3)
+    assert len(m.detections[a]) == n1 + n2
