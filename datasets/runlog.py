@@ -30,7 +30,7 @@ the back-end's small corrections of old poses (iSAM2 moves hundreds of past pose
 micrometres to millimetres every update). ``/bpda/poses`` therefore logs a past pose only when
 it has moved by more than ``pose_tolerance`` (metres, and the same bound on rotation-matrix
 entries, about radians) since it was last logged; the current frame's pose is always logged
-(rounded to ``POSE_DECIMALS``). A trajectory reconstructed from the log is within
+(rounded by :func:`pose_decimals`). A trajectory reconstructed from the log is within
 ``pose_tolerance`` of the estimator's at every frame (0 logs every change at full precision).
 
 **Robustness.** Chunks are zstd-compressed and written as soon as they fill (``chunk_size``
@@ -175,9 +175,15 @@ DEFAULT_SNAPSHOT_EVERY: Final = 50
 DEFAULT_POSE_TOLERANCE: Final = 1e-3
 """Metres (and rotation-matrix entries, ~radians): past poses that moved less are not re-logged."""
 
-POSE_DECIMALS: Final = (7, 9)
-"""Decimals of the translations (metres) and quaternion components written on ``/bpda/poses``
-when ``pose_tolerance > 0`` (with 0, the full double precision is written)."""
+def pose_decimals(pose_tolerance: float) -> tuple[int, int]:
+    """Decimals of the translations (metres) and quaternion components written on
+    ``/bpda/poses`` when ``pose_tolerance > 0`` (with 0, the full double precision is written):
+    a rounding error of at most a fortieth of the tolerance (5 and 7 decimals at 1 mm).
+    Together with re-logging a pose once it moved by 0.9 tolerance, a reconstructed pose stays
+    within the tolerance. Digits beyond that are incompressible noise: at 7 and 9 decimals
+    this channel was 100 MB of a 3,000-frame ``sim:loop`` log."""
+    d = max(0, math.ceil(-math.log10(pose_tolerance / 20.0)))
+    return d, d + 2
 
 WORLD_FRAME: Final = "world"
 BODY_FRAME: Final = "base_link"
@@ -715,6 +721,16 @@ def _finite(value: Any) -> Any:
     return value
 
 
+def _g7(x: float) -> float:
+    """``x`` to 7 significant digits (float32 precision): what the estimator-output channels
+    store. Full float64 digits are incompressible noise that made a 3,000-frame log 73 MB."""
+    return float(f"{x:.7g}") if math.isfinite(x) else x
+
+
+def _g7s(values: Iterable[float]) -> list[float]:
+    return [float(f"{x:.7g}") if math.isfinite(x) else x for x in values]
+
+
 def _records_json(frame: int, stamp: float, records: Sequence[AssociationRecord]) -> bytes:
     """The ``bpda.AssociationRecords`` message of one frame (every field of every record)."""
     out = []
@@ -722,12 +738,12 @@ def _records_json(frame: int, stamp: float, records: Sequence[AssociationRecord]
         cands = [
             {
                 "landmark": None if c.landmark is None else int(c.landmark),
-                "d2": None if c.landmark is None else c.d2,
-                "prior": c.prior,
-                "log_geometric": c.log_geometric,
-                "log_semantic": c.log_semantic,
-                "posterior": c.posterior,
-                "tempered_posterior": c.tempered_posterior,
+                "d2": None if c.landmark is None else _g7(c.d2),
+                "prior": _g7(c.prior),
+                "log_geometric": _g7(c.log_geometric),
+                "log_semantic": _g7(c.log_semantic),
+                "posterior": _g7(c.posterior),
+                "tempered_posterior": _g7(c.tempered_posterior),
             }
             for c in r.candidates
         ]
@@ -737,11 +753,11 @@ def _records_json(frame: int, stamp: float, records: Sequence[AssociationRecord]
                 "decision": r.decision.value,
                 "landmark": None if r.landmark is None else int(r.landmark),
                 "candidates": cands,
-                "entropy": r.entropy,
+                "entropy": _g7(r.entropy),
                 "ambiguous": bool(r.ambiguous),
                 "tempered": bool(r.tempered),
-                "alpha_t": r.alpha_t,
-                "position_world": r.position_world.tolist(),
+                "alpha_t": _g7(r.alpha_t),
+                "position_world": _g7s(r.position_world.tolist()),
                 "gt_landmark": None if r.gt_landmark is None else int(r.gt_landmark),
                 "has_gt": bool(r.has_gt),
             }
@@ -754,10 +770,10 @@ def _landmark_rows(states: Sequence[LandmarkState]) -> list[dict[str, Any]]:
     return [
         {
             "id": int(s.id),
-            "mean": s.mean.tolist(),
-            "covariance": s.covariance.ravel().tolist(),
-            "class_counts": s.class_counts.tolist(),
-            "count": float(s.count),
+            "mean": _g7s(s.mean.tolist()),
+            "covariance": _g7s(s.covariance.ravel().tolist()),
+            "class_counts": _g7s(s.class_counts.tolist()),
+            "count": _g7(float(s.count)),
             "status": s.status.value,
             "created_frame": int(s.created_frame),
             "last_seen_frame": int(s.last_seen_frame),
@@ -1099,7 +1115,7 @@ class _LogEncoder:
         fresh = ~self._known[frames]
         if self.pose_tolerance > 0 and len(frames):
             moved = np.abs(poses - self._logged[frames]).reshape(len(frames), 16).max(axis=1)
-            keep = fresh | (moved > self.pose_tolerance) | (frames == t)
+            keep = fresh | (moved > 0.9 * self.pose_tolerance) | (frames == t)
         else:
             keep = np.ones(len(frames), dtype=bool)
         kf, kp = frames[keep], poses[keep]
@@ -1107,9 +1123,10 @@ class _LogEncoder:
         self._known[kf] = True
         self._counts["pose_updates"] += len(kf)
         p7 = _pose7(kp)
-        if self.pose_tolerance > 0:  # shorter numbers; far below the tolerance
-            p7[:, :3] = np.round(p7[:, :3], POSE_DECIMALS[0])
-            p7[:, 3:] = np.round(p7[:, 3:], POSE_DECIMALS[1])
+        if self.pose_tolerance > 0:  # shorter numbers; below a fortieth of the tolerance
+            d_t, d_q = pose_decimals(self.pose_tolerance)
+            p7[:, :3] = np.round(p7[:, :3], d_t)
+            p7[:, 3:] = np.round(p7[:, 3:], d_q)
         msg = {"frame": t, "stamp": stamp, "frames": kf.tolist(), "poses": p7.tolist()}
         self._add(POSES_TOPIC, _dumps(msg), ns, t)
 

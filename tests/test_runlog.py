@@ -151,16 +151,17 @@ def assert_same_landmarks(got: dict[int, LandmarkState], want: dict[int, Landmar
     for j, w in want.items():
         g = got[j]
         assert g.id == w.id
-        np.testing.assert_array_equal(g.mean, w.mean)
-        np.testing.assert_array_equal(g.covariance, w.covariance)
-        np.testing.assert_array_equal(g.class_counts, w.class_counts)
-        assert g.count == w.count
+        # estimator outputs are stored to 7 significant digits (runlog._g7)
+        np.testing.assert_allclose(g.mean, w.mean, rtol=1e-6, atol=0)
+        np.testing.assert_allclose(g.covariance, w.covariance, rtol=1e-6, atol=0)
+        np.testing.assert_allclose(g.class_counts, w.class_counts, rtol=1e-6, atol=0)
+        assert math.isclose(g.count, w.count, rel_tol=1e-6)
         assert g.status is w.status
         assert (g.created_frame, g.last_seen_frame) == (w.created_frame, w.last_seen_frame)
 
 
 def _same_float(a: float, b: float) -> bool:
-    return (math.isnan(a) and math.isnan(b)) or a == b
+    return (math.isnan(a) and math.isnan(b)) or a == b or math.isclose(a, b, rel_tol=1e-6)
 
 
 def assert_same_records(
@@ -173,7 +174,7 @@ def assert_same_records(
         assert (g.gt_landmark, g.has_gt) == (w.gt_landmark, w.has_gt)
         for name in ("entropy", "alpha_t"):
             assert _same_float(getattr(g, name), getattr(w, name)), name
-        np.testing.assert_array_equal(g.position_world, w.position_world)
+        np.testing.assert_allclose(g.position_world, w.position_world, rtol=1e-6, atol=0)
         assert len(g.candidates) == len(w.candidates)
         for cg, cw in zip(g.candidates, w.candidates, strict=True):
             assert cg.landmark == cw.landmark
@@ -188,7 +189,10 @@ def assert_state_matches(st: rl.FrameState, rec: Recorder, dataset: Dataset, ato
     frames, poses, landmarks = rec.states[t]
     np.testing.assert_array_equal(st.trajectory_frames, frames)
     assert np.abs(st.trajectory_poses - poses).max() <= atol
-    np.testing.assert_allclose(st.T_world_body, rec.results[t].T_world_body, rtol=0, atol=1e-6)
+    # the current pose is rounded to 1/40 of the pose tolerance (runlog.pose_decimals)
+    np.testing.assert_allclose(
+        st.T_world_body, rec.results[t].T_world_body, rtol=0, atol=max(1e-6, atol / 20)
+    )
     assert_same_landmarks(st.landmarks, landmarks)
     assert_same_records(st.associations, rec.results[t].associations)
     assert st.landmarks_removed == tuple(rec.results[t].landmarks_removed)
@@ -230,13 +234,13 @@ def test_state_at_matches_what_the_estimator_reported(logged: Logged, log: rl.Ru
     assert log.num_frames == logged.n and log.complete and log.truncated is None
     rng = np.random.default_rng(7)
     frames = sorted({0, logged.n - 1, *rng.choice(logged.n, 30, replace=False).tolist()})
-    # a pose is re-logged once it moves by more than pose_tolerance; values are rounded to 1e-7
-    atol = log.pose_tolerance + 1e-6
+    # a pose is re-logged once it moves by 0.9 pose_tolerance; values are rounded to 1/40 of it
+    atol = log.pose_tolerance
     for t in frames:
         assert_state_matches(log.state_at(t), logged.recorder, logged.dataset, atol)
     # the per-frame online estimates are those of the summary
     np.testing.assert_allclose(
-        log.online_trajectory, logged.recorder.summary.online_trajectory, atol=1e-6
+        log.online_trajectory, logged.recorder.summary.online_trajectory, atol=atol / 20
     )
 
 
@@ -296,7 +300,7 @@ def test_summary_metadata_and_counts(logged: Logged, log: rl.RunLog) -> None:
     assert info["metrics"] == log.metrics and info["config"] == log.config
     assert info["ambiguous"] == counts["ambiguous"] and info["tempered"] == counts["tempered"]
     assert info["births"] == counts["births"]
-    assert info["counts"]["removed"] == counts["discarded"]
+    assert info["counts"]["removed"] == counts["discarded"] + counts["merged"]
     assert info["landmarks_final"] == len(summary.landmarks)
     assert info["file_bytes"] == logged.path.stat().st_size
     topics = {*JSON_SCHEMAS, *FOXGLOVE_SCHEMAS, "/odometry", "/detections"}
@@ -675,11 +679,11 @@ class KilledRun:
     def check(self, killed: rl.RunLog) -> None:
         for t in range(killed.num_frames):
             st = killed.state_at(t)
-            np.testing.assert_allclose(st.T_world_body, self.reports[t]["T"], atol=1e-6)
+            np.testing.assert_allclose(st.T_world_body, self.reports[t]["T"], atol=1e-4)
             want = {int(j): m for j, m in self.reports[t]["landmarks"].items()}
             assert sorted(st.landmarks) == sorted(want)
             for j, m in want.items():
-                assert st.landmarks[j].mean.tolist() == m
+                np.testing.assert_allclose(st.landmarks[j].mean, m, rtol=1e-6, atol=0)
 
 
 def test_sigkill_mid_run(log: rl.RunLog, tmp_path: Path) -> None:
