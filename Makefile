@@ -9,7 +9,7 @@ SYSTEM_PACKAGES := libusb-1.0-0 chromium
 APT := $(shell command -v apt-get 2>/dev/null)
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test lint sysdeps venv clean
+.PHONY: demo test lint sysdeps venv clean docker-test
 
 demo: venv
 	$(VENV)/bin/bpda-slam demo
@@ -20,6 +20,10 @@ test: venv
 
 lint: venv
 	$(VENV)/bin/ruff check .
+
+# Build the Docker image with podman, run it and check it (minutes; not part of `make test`).
+docker-test: venv
+	bash scripts/docker-test.sh
 
 # System packages the project needs, installed only when missing (Debian).
 sysdeps:

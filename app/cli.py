@@ -364,6 +364,38 @@ def demo_cmd(
         handle.stop()
 
 
+@app.command("serve")
+def serve_cmd(
+    host: Annotated[str, typer.Option(help="address to bind (API and viewer)")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="port of the API and the index page")] = 8000,
+    logs: Annotated[
+        Path, typer.Option(help="logs directory: run logs and scenarios (created if missing)")
+    ] = Path("logs"),
+    viewer_port: Annotated[int, typer.Option(help="port of the browser viewer")] = 8080,
+    max_runs: Annotated[
+        int, typer.Option(min=1, help="runs at once; the others wait in a queue")
+    ] = 1,
+    max_upload_mb: Annotated[
+        float, typer.Option(min=0.001, help="largest accepted upload (MiB)")
+    ] = 512.0,
+    open_latest: Annotated[
+        bool, typer.Option(help="show the newest run log in the viewer at start")
+    ] = True,
+) -> None:
+    """Serve the HTTP API (/api, documented at /docs), the index page (/) and the viewer."""
+    from bpda_slam.app.service import serve
+
+    serve(
+        logs_dir=logs,
+        host=host,
+        port=port,
+        viewer_port=viewer_port,
+        max_runs=max_runs,
+        max_upload_mb=max_upload_mb,
+        open_latest=open_latest,
+    )
+
+
 def main() -> None:
     app()
 
