@@ -53,6 +53,10 @@ def _load_builtin_families() -> None:
         register_family(
             kitti_stereo.NAME, kitti_stereo.open_kitti_stereo, kitti_stereo.list_kitti_stereo
         )
+    if "rgbd" not in _FAMILIES:
+        from . import rgbd
+
+        register_family(rgbd.NAME, rgbd.open_rgbd, rgbd.list_rgbd)
 
 
 def parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
