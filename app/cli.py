@@ -293,28 +293,56 @@ def _print_log_summary(path: Path, s: dict) -> None:
 
 @app.command("bench")
 def bench_cmd(
-    out: Annotated[Path, typer.Option(help="output folder for report.md and results.json")] = Path(
-        "bench-out"
-    ),
-    datasets: Annotated[str, typer.Option(help="comma-separated data sets")] = (
-        "sim:office,sim:aliased,sim:noisy-classifier,sim:clutter"
-    ),
-    strategies: Annotated[str, typer.Option(help="comma-separated strategies")] = (
-        "oracle,bpda-gmm,nn,jcbb,pda-fixed,maxmix-fixed"
-    ),
-    seeds: Annotated[str, typer.Option(help="comma-separated seeds")] = "1,2,3",
+    suite: Annotated[
+        str | None,
+        typer.Option(
+            help="quick (minutes), full (hours), or custom (--datasets/--strategies/--seeds)"
+        ),
+    ] = None,
+    out: Annotated[
+        Path, typer.Option(help="output folder: report.md, results.json, PNG plots, journal")
+    ] = Path("bench-out"),
     jobs: Annotated[int, typer.Option(help="local worker processes")] = 1,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(help="address of a running Dask scheduler to send the runs to"),
+    ] = None,
+    datasets: Annotated[
+        str | None, typer.Option(help="custom suite: comma-separated data sets")
+    ] = None,
+    strategies: Annotated[
+        str | None, typer.Option(help="custom suite: comma-separated strategies")
+    ] = None,
+    seeds: Annotated[str | None, typer.Option(help="custom suite: comma-separated seeds")] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
-    """Compare strategies on data sets and seeds side by side; writes OUT/report.md."""
-    from bpda_slam.app.bench import main_comparison
+    """Run a benchmark suite and write OUT/report.md, OUT/results.json and plots.
 
-    path = main_comparison(
-        out,
-        [d for d in datasets.split(",") if d],
-        [s for s in strategies.split(",") if s],
-        [int(x) for x in seeds.split(",") if x],
-        jobs,
-    )
+    Without --suite: the quick suite, or the custom comparison when --datasets, --strategies or
+    --seeds is given (defaults of the custom comparison: four simulated data sets, every
+    strategy, seeds 1-3). An interrupted suite resumes from OUT/journal.jsonl.
+    """
+    from bpda_slam.app.bench import ALL_STRATEGIES, DEFAULT_DATASETS, BenchError, run_suite
+    from bpda_slam.app.bench_suites import custom_suite, make_suite
+
+    custom_flags = any(x is not None for x in (datasets, strategies, seeds))
+    name = suite or ("custom" if custom_flags else "quick")
+    try:
+        if name == "custom":
+            chosen = custom_suite(
+                [d for d in (datasets or ",".join(DEFAULT_DATASETS)).split(",") if d],
+                [s for s in (strategies or ",".join(ALL_STRATEGIES)).split(",") if s],
+                [int(x) for x in (seeds or "1,2,3").split(",") if x],
+            )
+        elif custom_flags:
+            raise BenchError(
+                f"--datasets/--strategies/--seeds make a custom suite; drop --suite {name}"
+            )
+        else:
+            chosen = make_suite(name)
+        path = run_suite(chosen, out, jobs, scheduler, progress=not quiet)
+    except (BenchError, ValueError) as exc:
+        _fail(str(exc))
     typer.echo(f"wrote {path}")
 
 
