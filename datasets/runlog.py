@@ -172,13 +172,13 @@ DEFAULT_CHUNK_SIZE: Final = 256 * 1024
 those), while the per-chunk records (chunk header, message indexes) stay about 1% of the file
 and zstd still sees enough data to compress well (~2.8x)."""
 DEFAULT_SNAPSHOT_EVERY: Final = 50
-DEFAULT_POSE_TOLERANCE: Final = 1e-3
+DEFAULT_POSE_TOLERANCE: Final = 1e-2
 """Metres (and rotation-matrix entries, ~radians): past poses that moved less are not re-logged."""
 
 def pose_decimals(pose_tolerance: float) -> tuple[int, int]:
     """Decimals of the translations (metres) and quaternion components written on
     ``/bpda/poses`` when ``pose_tolerance > 0`` (with 0, the full double precision is written):
-    a rounding error of at most a fortieth of the tolerance (5 and 7 decimals at 1 mm).
+    a rounding error of at most a fortieth of the tolerance (4 and 6 decimals at 1 cm).
     Together with re-logging a pose once it moved by 0.9 tolerance, a reconstructed pose stays
     within the tolerance. Digits beyond that are incompressible noise: at 7 and 9 decimals
     this channel was 100 MB of a 3,000-frame ``sim:loop`` log."""

@@ -740,7 +740,9 @@ def test_cut_copies_are_readable_up_to_the_damage(
             previous = part.num_frames
             if part.num_frames:
                 t = part.num_frames - 1
-                assert_state_matches(part.state_at(t), logged.recorder, logged.dataset, 2e-3)
+                assert_state_matches(
+                    part.state_at(t), logged.recorder, logged.dataset, part.pose_tolerance
+                )
         assert summarize_log(cut)["frames"] == part.num_frames
     assert previous > 0.9 * log.num_frames
 
@@ -756,7 +758,7 @@ def test_corrupted_chunk_stops_the_reading_there(
     with open_log(bad) as part:
         assert part.truncated is not None and 0 < part.num_frames < log.num_frames
         assert_state_matches(
-            part.state_at(part.num_frames - 1), logged.recorder, logged.dataset, 2e-3
+            part.state_at(part.num_frames - 1), logged.recorder, logged.dataset, part.pose_tolerance
         )
 
 
