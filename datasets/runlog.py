@@ -1160,6 +1160,10 @@ class _LogEncoder:
                     "stamp": self._last_stamp,
                     "frames": _ranges(frames),
                     "landmarks": _landmark_rows(landmarks),
+                    "associations": [
+                        [int(f), int(i), -1 if j is None else int(j)]
+                        for f, i, j in summary.associations
+                    ],
                 }
             ),
             ns,
@@ -1834,6 +1838,8 @@ class ConvergedResult:
     frames: np.ndarray  # (N,)
     trajectory: np.ndarray  # (N, 4, 4) T_world_body
     landmarks: dict[int, LandmarkState]
+    # (frame, detection index) -> final landmark (after merges) or None; None: not logged
+    associations: dict[tuple[int, int], int | None] | None = None
 
 
 @dataclass(frozen=True)
@@ -2618,7 +2624,13 @@ class RunLog:
                 f"{CONVERGED_TOPIC} lists {len(frames)} frames"
             )
         lms = {int(r["id"]): _landmark_state(r) for r in conv["landmarks"]}
-        return ConvergedResult(frames, _T_from_pose7(poses), lms)
+        assoc = conv.get("associations")
+        final = (
+            None
+            if assoc is None
+            else {(int(f), int(i)): (None if j < 0 else int(j)) for f, i, j in assoc}
+        )
+        return ConvergedResult(frames, _T_from_pose7(poses), lms, final)
 
     # -- access ---------------------------------------------------------------------------
 

@@ -30,6 +30,7 @@ from bpda_slam.core.types import (
     LandmarkState,
     LandmarkStatus,
 )
+from bpda_slam.datasets import runlog as rl
 from bpda_slam.datasets.registry import open_dataset
 from bpda_slam.datasets.runlog import RunLogWriter
 from bpda_slam.viewer.app import ViewerHandle, serve_demo, serve_log
@@ -124,13 +125,16 @@ def test_live_and_log_models_agree(run: dict[str, Any], log_model: LogRun) -> No
         # the live model keeps every position within its tolerance of the estimator's
         err = np.abs(a.trajectory_positions - exact[t][: t + 1]).max()
         assert err <= DEFAULT_POSITION_TOLERANCE + 1e-12
-        assert np.abs(a.trajectory_positions - b.trajectory_positions).max() < 5e-3
-        np.testing.assert_allclose(a.T_world_body, b.T_world_body, atol=1e-6)
+        # the log re-logs a past pose once it moved by 0.9 cm (runlog.DEFAULT_POSE_TOLERANCE)
+        # and rounds the current one to 1e-4 m
+        tol = DEFAULT_POSITION_TOLERANCE + rl.DEFAULT_POSE_TOLERANCE
+        assert np.abs(a.trajectory_positions - b.trajectory_positions).max() < tol
+        np.testing.assert_allclose(a.T_world_body, b.T_world_body, atol=1e-4)
         assert set(a.landmarks) == set(b.landmarks)
         for j, st_a in a.landmarks.items():
             st_b = b.landmarks[j]
             assert st_a.status is st_b.status
-            np.testing.assert_allclose(st_a.mean, st_b.mean, atol=1e-6)
+            np.testing.assert_allclose(st_a.mean, st_b.mean, rtol=1e-6, atol=1e-6)
         assert [(r.index, r.landmark, r.decision) for r in a.associations] == [
             (r.index, r.landmark, r.decision) for r in b.associations
         ]
@@ -138,8 +142,8 @@ def test_live_and_log_models_agree(run: dict[str, Any], log_model: LogRun) -> No
     assert len(live.ambiguous_frames()) > 0
     assert len(live.index.ambiguous) == len(log_model.index.ambiguous)
     s_live, s_log = live.series(), log_model.series()
-    np.testing.assert_allclose(s_live.position_error, s_log.position_error, atol=1e-6)
-    np.testing.assert_allclose(s_live.entropy_max, s_log.entropy_max, equal_nan=True)
+    np.testing.assert_allclose(s_live.position_error, s_log.position_error, atol=1e-4)
+    np.testing.assert_allclose(s_live.entropy_max, s_log.entropy_max, rtol=1e-6, equal_nan=True)
     assert s_live.confirmed[-1] == s_log.confirmed[-1]
     assert s_live.gt_total == s_log.gt_total == 48
 

@@ -57,6 +57,9 @@ def metrics_from_log(
         ]
     rows = list(decisions)
     final = conv.landmarks
+    merged = getattr(conv, "associations", None)  # final assignment, merges applied
+    if merged is not None:
+        rows = [(f, i, merged.get((f, i), j), *rest) for f, i, j, *rest in rows]
     assignments = [
         (f, i, j if (j is not None and j in final) else None)
         for f, i, j, dec, _, _ in rows
