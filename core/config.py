@@ -47,6 +47,11 @@ class FrontendConfig(_Section):
     sigma_new: float = Field(2.0, gt=0, description="std of the base measure G0 (m)")
     a0: float = Field(0.5, gt=0, description="Dirichlet prior pseudo-count per class")
     pose_inflation: float = Field(0.01, ge=0, description="isotropic m^2 added to Rw")
+    pose_uncertainty: bool = Field(
+        False,
+        description="also add the predicted pose's marginal, J P J^T, to Rw (iSAM2 marginal of "
+        "the previous pose through the odometry): gates widen as the trajectory drifts",
+    )
     min_component_weight: float = Field(0.05, ge=0, le=1)
     confusion: list[list[float]] | None = Field(
         None, description="optional KxK classifier confusion C[true, predicted] for c_ij"

@@ -146,7 +146,13 @@ class Estimator:
         T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
         self.backend.add_pose(frame.index, T_pred, None if first else frame.odometry)
 
-        dets = self._prepare(frame, T_pred)
+        P_pred = None
+        needs_P = getattr(self.strategy, "needs_pose_covariance", False)
+        if not first and (needs_P or self.config.frontend.pose_uncertainty):
+            P_pred = self._predicted_covariance(frame)
+        dets = self._prepare(
+            frame, T_pred, P_pred if self.config.frontend.pose_uncertainty else None
+        )
         self._frame_gates = self._gate_frame(dets)
         ctx = FrameContext(
             frame=frame.index,
@@ -157,10 +163,8 @@ class Estimator:
             gt_to_landmark=self.gt_to_landmark,
             log_new_likelihood=self.log_new,
         )
-        if getattr(self.strategy, "needs_pose_covariance", False) and not first:
-            ctx = dataclasses.replace(
-                ctx, T_world_body=T_pred, pose_covariance=self._predicted_covariance(frame)
-            )
+        if needs_P and not first:
+            ctx = dataclasses.replace(ctx, T_world_body=T_pred, pose_covariance=P_pred)
         hyps = self.strategy.associate(ctx, dets)
         changed: set[int] = set()
         records = [self._apply(frame.index, h, changed) for h in hyps]
@@ -222,9 +226,13 @@ class Estimator:
         Ad = gtsam.Pose3(frame.odometry.T_prev_curr).inverse().AdjointMap()
         return Ad @ P @ Ad.T + frame.odometry.covariance
 
-    def _prepare(self, frame: Frame, T: np.ndarray) -> list[DetectionInput]:
+    def _prepare(
+        self, frame: Frame, T: np.ndarray, P: np.ndarray | None = None
+    ) -> list[DetectionInput]:
         """Detections in the world frame: ``zw = T z``, ``Rw = R_wb R R_wb^T + pose_inflation``
-        (DESIGN.md §2)."""
+        (DESIGN.md §2), plus ``J P J^T`` with ``J = R_wb [-[z]x, I]`` (the Jacobian of ``T z``
+        in GTSAM's (rotation, translation) tangent) when the pose covariance ``P`` is given
+        (``frontend.pose_uncertainty``)."""
         if not frame.detections:
             return []
         R_wb, t = T[:3, :3], T[:3, 3]
@@ -238,6 +246,14 @@ class Estimator:
         R = np.array([d.covariance for d in frame.detections])
         zw = z @ R_wb.T + t
         Rw = R_wb @ R @ R_wb.T + self.config.frontend.pose_inflation * np.eye(3)
+        if P is not None:
+            J = np.zeros((len(z), 3, 6))
+            J[:, 0, 1], J[:, 0, 2] = z[:, 2], -z[:, 1]  # -[z]x
+            J[:, 1, 0], J[:, 1, 2] = -z[:, 2], z[:, 0]
+            J[:, 2, 0], J[:, 2, 1] = z[:, 1], -z[:, 0]
+            J[:, :, 3:] = np.eye(3)
+            J = R_wb @ J
+            Rw = Rw + J @ P @ J.transpose(0, 2, 1)
         Rw_inv = np.linalg.inv(Rw)
         self._max_range_seen = max(self._max_range_seen, float(np.linalg.norm(z, axis=1).max()))
         return [

@@ -99,3 +99,33 @@ def test_duplicate_landmarks_are_merged() -> None:
     assert all(a["landmark"] is None or a["landmark"] in ids for a in exp["associations"])
     oracle = run(ds, build_config(strategy="oracle"))
     assert oracle.summary.extra["counts"]["merged"] == 0
+
+
+def test_pose_uncertainty_adds_the_propagated_pose_covariance(small) -> None:
+    """``frontend.pose_uncertainty``: ``Rw`` gains ``J P J^T`` where ``J`` is the derivative of
+    the world point ``T Exp(xi) z`` with respect to the pose perturbation ``xi`` (checked by
+    central differences through gtsam's ``Pose3.retract``)."""
+    import gtsam
+
+    est = Estimator(
+        build_config(overrides=["frontend.pose_uncertainty=true"]), small.class_names, small.sensor
+    )
+    frame = next(f for f in small if len(f.detections) >= 2)
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6)) * 0.05
+    P = A @ A.T + 1e-4 * np.eye(6)
+    T = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.1, -0.2, 0.7), np.array([1.0, -2.0, 0.5]))
+    plain = est._prepare(frame, T.matrix())
+    infl = est._prepare(frame, T.matrix(), P)
+    for a, b, d in zip(plain, infl, frame.detections, strict=True):
+        J = np.zeros((3, 6))
+        for k in range(6):
+            e = np.zeros(6)
+            e[k] = 1e-6
+            hi = T.retract(e).transformFrom(d.position)
+            lo = T.retract(-e).transformFrom(d.position)
+            J[:, k] = (hi - lo) / 2e-6
+        np.testing.assert_allclose(b.Rw, a.Rw + J @ P @ J.T, atol=1e-9)
+        np.testing.assert_allclose(b.zw, a.zw)
+    out = run(small, build_config(overrides=["frontend.pose_uncertainty=true"]))
+    assert out.metrics["association_accuracy"] > 0.9
