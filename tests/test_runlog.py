@@ -233,7 +233,7 @@ def checked_frames(rec: Recorder) -> set[int]:
 def test_state_at_matches_what_the_estimator_reported(logged: Logged, log: rl.RunLog) -> None:
     assert log.num_frames == logged.n and log.complete and log.truncated is None
     rng = np.random.default_rng(7)
-    frames = sorted({0, logged.n - 1, *rng.choice(logged.n, 30, replace=False).tolist()})
+    frames = sorted({0, logged.n - 1, *rng.choice(logged.n, 100, replace=False).tolist()})
     # a pose is re-logged once it moves by 0.9 pose_tolerance; values are rounded to 1/40 of it
     atol = log.pose_tolerance
     for t in frames:
