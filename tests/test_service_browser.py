@@ -28,7 +28,8 @@ FLAGS = [
     "--disable-sync",
     "--no-first-run",
 ]
-RUN_SPEC = "sim:aliased?frames=120&spacing=0.5"
+# long enough (a few seconds even on a quiet machine) for the 1 s poll to see it mid-way
+RUN_SPEC = "sim:aliased?frames=600&spacing=0.5"
 """Small on purpose: software WebGL (SwiftShader) is slow."""
 
 pytestmark = pytest.mark.skipif(
@@ -96,7 +97,7 @@ def test_index_page_starts_a_run_and_opens_it_in_the_viewer(
         time.sleep(0.25)
     assert seen[-1][0] == "done", seen[-1]
     assert any(s == "running" and 0 < v < m for s, v, m in seen), f"no progress shown: {seen}"
-    assert seen[-1][1] == seen[-1][2] == 120
+    assert seen[-1][1] == seen[-1][2] == 600
     status = httpx.get(f"{server.url}/api/runs/{run_id}").json()
     assert status["overrides"] == {"frontend.alpha": 2}
     cells = page.locator(f'[id="run-{run_id}"] td.num').all_inner_texts()
@@ -112,9 +113,9 @@ def test_index_page_starts_a_run_and_opens_it_in_the_viewer(
     viewer = new_tab.value
     viewer.wait_for_url(f"**:{server.viewer_port}/**", timeout=120_000)
     viewer.wait_for_selector("canvas", timeout=90_000)
-    viewer.wait_for_selector("#bpda-status:has-text('120 frames, finished')", timeout=90_000)
+    viewer.wait_for_selector("#bpda-status:has-text('600 frames, finished')", timeout=90_000)
     text = viewer.inner_text("#bpda-status")
-    assert "bpda-gmm on sim:aliased" in text and "frames=120" in text, text
+    assert "bpda-gmm on sim:aliased" in text and "frames=600" in text, text
     assert httpx.get(f"{server.url}/api/viewer").json()["log"] == log_name
     page.wait_for_selector("#viewer-link:not([hidden])")
     assert f":{server.viewer_port}/" in (page.get_attribute("#viewer-link", "href") or "")
