@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import json
-import math
 import os
 import re
 import secrets
@@ -31,6 +30,8 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
+
+from bpda_slam.datasets.runlog import jsonable
 
 LOG_NAME_RE: Final = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,122}\.mcap$")
 NAME_RULE: Final = (
@@ -89,25 +90,6 @@ def validate_name(name: str) -> str:
     if not isinstance(name, str) or not LOG_NAME_RE.fullmatch(name) or ".." in name:
         raise InvalidLogName(f"invalid log name {name!r}: {NAME_RULE}")
     return name
-
-
-def jsonable(value: Any) -> Any:
-    """``value`` with numpy types made plain and non-finite floats made ``None`` (JSON has no
-    NaN)."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    return value
 
 
 def dumps(value: Any) -> bytes:

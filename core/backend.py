@@ -373,15 +373,7 @@ class Backend:
         spec = self.semantic_factor(handle)
         if spec.decouple_pose == bool(decouple_pose):
             return
-        new = self._build(
-            spec.frame,
-            spec.detection_index,
-            spec.z,
-            spec.R,
-            spec.candidates,
-            spec.null_weight,
-            bool(decouple_pose),
-        )
+        new = self._rebuilt(spec, decouple_pose=bool(decouple_pose))
         self._unregister(handle)
         self._register(self._semantic_entry(new), handle)
 
@@ -412,19 +404,9 @@ class Backend:
                 rejected.append((spec.frame, spec.detection_index))
             else:
                 kept = tuple(c for c in spec.candidates if c[0] != j)
-                new = self._build(
-                    spec.frame,
-                    spec.detection_index,
-                    spec.z,
-                    spec.R,
-                    kept,
-                    spec.null_weight,
-                    spec.decouple_pose,
-                )
+                new = self._rebuilt(spec, candidates=kept)
                 self._register(self._semantic_entry(new), handle)
-        self._landmarks_known.discard(j)
-        self._landmark_hold.pop(j, None)
-        self._removed_since_update.add(j)
+        self._forget_landmark(j)
         return rejected
 
     def merge_landmark(self, j: int, into: int) -> None:
@@ -450,19 +432,9 @@ class Backend:
             for lm, w in spec.candidates:
                 lm = into if lm == j else lm
                 weights[lm] = min(1.0, weights.get(lm, 0.0) + w)
-            new = self._build(
-                spec.frame,
-                spec.detection_index,
-                spec.z,
-                spec.R,
-                tuple(weights.items()),
-                spec.null_weight,
-                spec.decouple_pose,
-            )
+            new = self._rebuilt(spec, candidates=tuple(weights.items()))
             self._register(self._semantic_entry(new), handle)
-        self._landmarks_known.discard(j)
-        self._landmark_hold.pop(j, None)
-        self._removed_since_update.add(j)
+        self._forget_landmark(j)
 
     # ------------------------------------------------------------------ solving
     def update(self) -> float:
@@ -592,6 +564,29 @@ class Backend:
         return SemanticSpec(
             frame, detection_index, z, R, candidates, null_weight, decouple_pose, state
         )
+
+    def _rebuilt(
+        self,
+        spec: SemanticSpec,
+        candidates: tuple[tuple[int, float], ...] | None = None,
+        decouple_pose: bool | None = None,
+    ) -> SemanticSpec:
+        """``spec`` built again with other candidates or another ``decouple_pose``."""
+        return self._build(
+            spec.frame,
+            spec.detection_index,
+            spec.z,
+            spec.R,
+            spec.candidates if candidates is None else candidates,
+            spec.null_weight,
+            spec.decouple_pose if decouple_pose is None else decouple_pose,
+        )
+
+    def _forget_landmark(self, j: int) -> None:
+        """``L(j)`` is no longer known (its factors were handled by the caller)."""
+        self._landmarks_known.discard(j)
+        self._landmark_hold.pop(j, None)
+        self._removed_since_update.add(j)
 
     def _semantic_entry(self, spec: SemanticSpec) -> _Entry:
         keys = tuple(spec.state.keys)
@@ -870,16 +865,10 @@ class Backend:
             self.factorization = "QR"
             self._params.setFactorization("QR")
             self.qr_fallbacks += 1
-            try:
-                self._rebuild(values)
-            except RuntimeError as again:
-                if not _is_indeterminate(again):
-                    raise BackendError(
-                        f"iSAM2 rebuild failed at frame {self._last_frame()}: {_short(str(again))}"
-                    ) from again
-                exc = again
-            else:
+            again = self._try_rebuild(values)
+            if again is None:
                 return
+            exc = again
         given: set[int] = set()
         for _ in range(self.max_recovery_attempts):
             diagnosis = self._diagnose(exc, values, new_handles, given, list(new_values.keys()))
@@ -888,20 +877,26 @@ class Backend:
             for key, reason in diagnosis:
                 given.add(key)
                 self._add_recovery_prior(key, values, reason)
-            try:
-                self._rebuild(values)
-            except RuntimeError as again:
-                if not _is_indeterminate(again):
-                    raise BackendError(
-                        f"iSAM2 rebuild failed at frame {self._last_frame()}: {_short(str(again))}"
-                    ) from again
-                exc = again
-                continue
-            return
+            again = self._try_rebuild(values)
+            if again is None:
+                return
+            exc = again
         raise BackendError(
             f"frame {self._last_frame()}: could not recover from an indeterminate system after "
             f"{len(given)} weak priors: {_short(str(exc))}"
         ) from exc
+
+    def _try_rebuild(self, values: gtsam.Values) -> RuntimeError | None:
+        """:meth:`_rebuild`; GTSAM's indeterminate-system error is returned, any other raised."""
+        try:
+            self._rebuild(values)
+        except RuntimeError as exc:
+            if not _is_indeterminate(exc):
+                raise BackendError(
+                    f"iSAM2 rebuild failed at frame {self._last_frame()}: {_short(str(exc))}"
+                ) from exc
+            return exc
+        return None
 
     def _diagnose(
         self,

@@ -700,17 +700,18 @@ def _dumps(msg: dict[str, Any]) -> bytes:
     try:
         return _JSON.encode(msg).encode()
     except ValueError:
-        return _JSON.encode(_finite(msg)).encode()
+        return _JSON.encode(jsonable(msg)).encode()
 
 
-def _finite(value: Any) -> Any:
-    """``value`` with numpy scalars made plain and non-finite floats replaced by ``None``."""
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy types made plain and non-finite floats replaced by ``None`` (JSON
+    has no NaN); used by every JSON writer of the package."""
     if isinstance(value, dict):
-        return {str(k): _finite(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _finite(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, np.bool_):
         return bool(value)
     if isinstance(value, np.integer):
@@ -952,7 +953,7 @@ class _LogEncoder:
             RUN_METADATA,
             {
                 "format_version": RUNLOG_FORMAT_VERSION,
-                "config": json.dumps(_finite(config)),
+                "config": json.dumps(jsonable(config)),
                 "strategy": str(strategy),
                 "dataset": dataset.name,
                 "frames_in_dataset": str(dataset.length),
@@ -1175,7 +1176,7 @@ class _LogEncoder:
         counts["backend_recoveries"] = int(summary.backend_recoveries)
         self._summary = {
             "counts": counts,
-            "estimator_counts": _finite(summary.extra.get("counts", {})),
+            "estimator_counts": jsonable(summary.extra.get("counts", {})),
             "runtime_s": float(summary.runtime_s),
             "strategy": str(summary.extra.get("strategy", "")),
         }
@@ -1196,7 +1197,7 @@ class _LogEncoder:
         self._mcap.add_metadata(
             SUMMARY_METADATA,
             {
-                "metrics": json.dumps(None if metrics is None else _finite(metrics)),
+                "metrics": json.dumps(None if metrics is None else jsonable(metrics)),
                 "counts": json.dumps(self._summary["counts"]),
                 "estimator_counts": json.dumps(self._summary["estimator_counts"]),
                 "runtime_s": repr(self._summary["runtime_s"]),
