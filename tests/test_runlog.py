@@ -293,7 +293,7 @@ def test_summary_metadata_and_counts(logged: Logged, log: rl.RunLog) -> None:
     assert log.dataset_name == logged.dataset.name
     assert log.class_names == logged.dataset.class_names
     assert log.created and log.software_version
-    assert log.metrics == json.loads(json.dumps(rl._finite(logged.outcome.metrics)))
+    assert log.metrics == json.loads(json.dumps(rl.jsonable(logged.outcome.metrics)))
     counts = summary.extra["counts"]
     info = summarize_log(logged.path)
     assert info["frames"] == logged.n and info["complete"] and info["truncated"] is None
