@@ -664,6 +664,29 @@ def evaluate(
     return report
 
 
+def landmark_arrays(
+    landmarks: Sequence[Any], gt_landmarks: Sequence[Any] | None
+) -> dict[str, np.ndarray | None]:
+    """The landmark arguments of :func:`evaluate` from estimated landmark states (``id``,
+    ``mean``, ``class_counts``) and ground-truth landmarks (``id``, ``position``,
+    ``class_index``; ``None`` when there are none): ids, positions, dominant classes."""
+    lms, gt = list(landmarks), gt_landmarks
+    return {
+        "est_landmark_ids": np.array([lm.id for lm in lms], dtype=np.int64),
+        "est_landmark_pos": np.array([lm.mean for lm in lms]).reshape(-1, 3),
+        "est_landmark_class": np.array(
+            [int(np.argmax(lm.class_counts)) for lm in lms], dtype=np.int64
+        ),
+        "gt_landmark_ids": None if gt is None else np.array([g.id for g in gt], dtype=np.int64),
+        "gt_landmark_pos": None
+        if gt is None
+        else np.array([g.position for g in gt]).reshape(-1, 3),
+        "gt_landmark_class": None
+        if gt is None
+        else np.array([g.class_index for g in gt], dtype=np.int64),
+    }
+
+
 def evaluate_run(dataset: Dataset, summary: RunSummary, match_radius: float) -> dict[str, Any]:
     """Every DESIGN.md §5 metric of a finished run against its data set's ground truth, plus
     ``backend_recoveries`` and the decision counts (``<kind>_decisions``). Detections are keyed
@@ -686,18 +709,7 @@ def evaluate_run(dataset: Dataset, summary: RunSummary, match_radius: float) -> 
     metrics = evaluate(
         est_T=summary.trajectory,
         gt_T=gt_T,
-        est_landmark_ids=np.array([lm.id for lm in lms], dtype=np.int64),
-        est_landmark_pos=np.array([lm.mean for lm in lms]).reshape(-1, 3),
-        est_landmark_class=np.array(
-            [int(np.argmax(lm.class_counts)) for lm in lms], dtype=np.int64
-        ),
-        gt_landmark_ids=None if gt_lm is None else np.array([g.id for g in gt_lm], dtype=np.int64),
-        gt_landmark_pos=None
-        if gt_lm is None
-        else np.array([g.position for g in gt_lm]).reshape(-1, 3),
-        gt_landmark_class=None
-        if gt_lm is None
-        else np.array([g.class_index for g in gt_lm], dtype=np.int64),
+        **landmark_arrays(lms, gt_lm),
         assignments=summary.associations,
         detection_gt=detection_gt,
         match_radius=match_radius,

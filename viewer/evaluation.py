@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from bpda_slam.core.config import Config, load_config
-from bpda_slam.core.metrics import evaluate, evaluate_run
+from bpda_slam.core.metrics import evaluate, evaluate_run, landmark_arrays
 from bpda_slam.core.types import Dataset, Decision, RunSummary
 
 TABLE_ROWS: tuple[tuple[str, str, int], ...] = (
@@ -82,18 +82,7 @@ def metrics_from_log(
     return evaluate(
         est_T=conv.trajectory,
         gt_T=gt_T,
-        est_landmark_ids=np.array([lm.id for lm in lms], dtype=np.int64),
-        est_landmark_pos=np.array([lm.mean for lm in lms]).reshape(-1, 3),
-        est_landmark_class=np.array(
-            [int(np.argmax(lm.class_counts)) for lm in lms], dtype=np.int64
-        ),
-        gt_landmark_ids=None if gt_lm is None else np.array([g.id for g in gt_lm], dtype=np.int64),
-        gt_landmark_pos=None
-        if gt_lm is None
-        else np.array([g.position for g in gt_lm]).reshape(-1, 3),
-        gt_landmark_class=None
-        if gt_lm is None
-        else np.array([g.class_index for g in gt_lm], dtype=np.int64),
+        **landmark_arrays(lms, gt_lm),
         assignments=assignments,
         detection_gt=detection_gt,
         match_radius=cfg.metrics.match_radius,
