@@ -183,9 +183,7 @@ class Backend:
             np.array([prior_sigma_rot] * 3 + [prior_sigma_trans] * 3, dtype=float)
         )
         if factorization not in ("AUTO", "CHOLESKY", "QR"):
-            raise BackendError(
-                f"factorization must be AUTO, CHOLESKY or QR, got {factorization!r}"
-            )
+            raise BackendError(f"factorization must be AUTO, CHOLESKY or QR, got {factorization!r}")
         self._fallback_to_qr = factorization == "AUTO"
         self.factorization = "CHOLESKY" if factorization == "AUTO" else factorization
         self._params = gtsam.ISAM2Params()
@@ -435,6 +433,35 @@ class Backend:
             new = self._rebuilt(spec, candidates=tuple(weights.items()))
             self._register(self._semantic_entry(new), handle)
         self._forget_landmark(j)
+
+    def reinitialize(self, poses: dict[int, np.ndarray], landmarks: dict[int, np.ndarray]) -> None:
+        """Move the linearisation point of the given poses (4x4) and landmarks (3,) and
+        re-linearise every factor there (a loop closure after drift, :mod:`.revisit`).
+
+        Pending changes are submitted first; then iSAM2 is rebuilt from the registry with
+        every semantic factor linearised at the new point, so each max-mixture factor picks
+        its winning component where the corrected estimate puts its variables (DESIGN.md §3),
+        not where the drifted one did. Costs one batch elimination.
+        """
+        if self._pending or self._pending_remove or self._pose_pending:
+            self._submit(refresh=False)
+        est = gtsam.Values(self._current_estimate())
+        for frame, T in poses.items():
+            key = X(int(frame))
+            if not est.exists(key):
+                raise BackendError(f"reinitialize: no pose for frame {frame}")
+            est.update(key, gtsam.Pose3(np.asarray(T, dtype=float)))
+        for j, p in landmarks.items():
+            j = int(j)
+            p = np.asarray(p, dtype=float)
+            if est.exists(L(j)):
+                est.update(L(j), p)
+            elif j in self._landmark_hold:
+                self._landmark_hold[j] = p.copy()
+            else:
+                raise BackendError(f"reinitialize: landmark {j} does not exist")
+        self._estimate = est
+        self._relinearize_all()
 
     # ------------------------------------------------------------------ solving
     def update(self) -> float:

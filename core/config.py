@@ -91,6 +91,55 @@ class LandmarkConfig(_Section):
     )
 
 
+class LoopClosureConfig(_Section):
+    """Recognising a revisit after drift (:mod:`.revisit`; an extension of DESIGN.md §2,
+    docs/loop-closure.md). Every strategy but the oracle."""
+
+    enabled: bool = True
+    min_inliers: int = Field(
+        5, ge=2, description="landmarks that must agree on one correction to close a loop"
+    )
+    min_source_count: float = Field(
+        2.0,
+        ge=1,
+        description="soft count a recent landmark needs to take part (single detections are "
+        "often clutter)",
+    )
+    min_margin: int = Field(
+        2,
+        ge=1,
+        description="the accepted correction must pair this many more landmarks than any "
+        "distinct one (repeated layouts give ties)",
+    )
+    min_inlier_fraction: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="share of the recent landmarks with an old candidate that must agree",
+    )
+    drift_fraction: float = Field(
+        0.1,
+        ge=0,
+        description="largest odometry drift per metre travelled: an old landmark last seen d m "
+        "of travel ago may have drifted by up to drift_fraction * d (plus the gate radius)",
+    )
+    window_ranges: float = Field(
+        2.0,
+        gt=0,
+        description="landmarks born within this many sensor ranges of travel are 'recent' "
+        "(candidates for duplicates of a revisited place); landmarks not seen for that long are "
+        "'old' (what a revisit can match)",
+    )
+    slack: float = Field(
+        0.02,
+        ge=0,
+        description="m^2 added to every source/target covariance: the drift between the recent "
+        "landmarks that their covariances do not carry (twice the default pose_inflation)",
+    )
+    max_yaw: float = Field(0.5, gt=0, le=3.1416, description="largest heading correction (rad)")
+    max_hypotheses: int = Field(2000, ge=10, description="correction hypotheses scored per search")
+
+
 class BackendConfig(_Section):
     """iSAM2 back-end with max-mixture semantic factors (DESIGN.md §3)."""
 
@@ -127,6 +176,7 @@ class Config(_Section):
     frontend: FrontendConfig = Field(default_factory=FrontendConfig)
     tempering: TemperingConfig = Field(default_factory=TemperingConfig)
     landmarks: LandmarkConfig = Field(default_factory=LandmarkConfig)
+    loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
     metrics: MetricsConfig = Field(default_factory=MetricsConfig)
 

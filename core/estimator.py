@@ -21,6 +21,7 @@ from .config import Config, Strategy
 from .crp import log_new_likelihood
 from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
 from .landmarks import CONFIRMED, LandmarkMap
+from .revisit import Correction, find_correction
 from .strategies import DetectionInput, FrameContext, Hypotheses, make_strategy
 from .types import (
     AssociationRecord,
@@ -85,7 +86,18 @@ class Estimator:
         self._traj = np.zeros((0, 4, 4))
         self._t_start: float | None = None
         self._frame_gates: list[GateResult] = []
-        self.counts = {"ambiguous": 0, "tempered": 0, "births": 0, "discarded": 0, "merged": 0}
+        self.counts = {
+            "ambiguous": 0,
+            "tempered": 0,
+            "births": 0,
+            "discarded": 0,
+            "merged": 0,
+            "loop_closures": 0,
+        }
+        self._path: list[float] = []  # odometry path length (m) up to each processed frame
+        self._births_unchecked: list[int] = []  # born since the last revisit search
+        self._rng = np.random.default_rng(config.seed)
+        self.loop_closures: list[dict[str, float | int]] = []
 
     # ------------------------------------------------------------------ gate
     def _gate(self, det: DetectionInput, exclude: set[int], only: int | None = None) -> GateResult:
@@ -143,6 +155,7 @@ class Estimator:
             )
         t0 = time.perf_counter()
         first = self._T_prev is None
+        lc_changed, lc_removed = (set(), []) if first else self._revisit()
         T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
         self.backend.add_pose(frame.index, T_pred, None if first else frame.odometry)
 
@@ -166,13 +179,13 @@ class Estimator:
         if needs_P and not first:
             ctx = dataclasses.replace(ctx, T_world_body=T_pred, pose_covariance=P_pred)
         hyps = self.strategy.associate(ctx, dets)
-        changed: set[int] = set()
+        changed: set[int] = set(lc_changed)
         records = [self._apply(frame.index, h, changed) for h in hyps]
         self.map.flush()
         changed.update(self.map.confirm_ready())
         merged = self._merge(changed)
         removed, rejected = self._expire(frame.index, T_pred)
-        removed = merged + removed
+        removed = lc_removed + merged + removed
         t1 = time.perf_counter()
 
         self.backend.update()
@@ -191,6 +204,8 @@ class Estimator:
 
         self._T_prev = T_cur
         self._last_frame = frame.index
+        step_m = 0.0 if first else float(np.linalg.norm(frame.odometry.T_prev_curr[:3, 3]))
+        self._path.append((self._path[-1] if self._path else 0.0) + step_m)
         self.frames.append(frame.index)
         self.stamps.append(frame.stamp)
         self.online.append(T_cur)
@@ -295,6 +310,7 @@ class Estimator:
         if dom is None:
             j = self.map.birth(det.zw, det.Rw, det.s, frame, det.index)
             self.counts["births"] += 1
+            self._births_unchecked.append(j)
             if self._oracle and det.gt_landmark is not None:
                 self.gt_to_landmark[det.gt_landmark] = j
             self.backend.add_landmark(j, det.zw)
@@ -428,6 +444,124 @@ class Estimator:
                     break
         return gone
 
+    def _path_at(self, frames: np.ndarray) -> np.ndarray:
+        """Odometry path length (m) at the given processed frames."""
+        idx = np.searchsorted(np.asarray(self.frames), frames)
+        return np.asarray(self._path)[np.clip(idx, 0, len(self._path) - 1)]
+
+    def _revisit(self) -> tuple[set[int], list[int]]:
+        """Before a frame: look for a loop closure after drift (:mod:`.revisit`) when
+        landmarks were born since the last look. "Recent" landmarks were born within
+        ``window_ranges`` sensor ranges of travel, "old" ones are confirmed and unseen for as
+        long; an old landmark last seen ``d`` m of travel ago may have drifted by
+        ``drift_fraction * d`` plus the gate radius. Returns the landmarks that changed and
+        the ids merged away."""
+        lc = self.config.loop_closure
+        new = self._births_unchecked
+        self._births_unchecked = []
+        if not lc.enabled or self._oracle or not new or len(self.frames) < 2:
+            return set(), []
+        m = self.map
+        active = m.active_ids()
+        if len(active) < 2 * lc.min_inliers:
+            return set(), []
+        now = self._path[-1]
+        reach = self.sensor.max_range if self.sensor is not None else self._max_range_seen
+        window = lc.window_ranges * max(reach, 1e-3)
+        since_born = now - self._path_at(m.created[active])
+        since_seen = now - self._path_at(m.last_seen[active])
+        src = active[(since_born <= window) & (m.n[active] >= lc.min_source_count - 1e-9)]
+        old = (since_seen > window) & (m.status[active] == CONFIRMED)
+        dst = active[old]
+        new_ids = src[m.last_seen[src] == self.frames[-1]]  # the evidence of the last frame
+        if len(src) < lc.min_inliers or len(dst) < lc.min_inliers or len(new_ids) == 0:
+            return set(), []
+        r0 = float(np.sqrt(self.d2_max * 2.0 * m.max_covariance_eig))
+        radius = r0 + lc.drift_fraction * since_seen[old]
+        pi = m.pi
+        corr = find_correction(
+            src,
+            m.mean[src],
+            m.cov[src],
+            pi[src],
+            dst,
+            m.mean[dst],
+            m.cov[dst],
+            pi[dst],
+            radius,
+            anchor=self._T_prev[:3, 3] if self._T_prev is not None else np.zeros(3),
+            d2_max=self.d2_max,
+            semantic_gate=self.config.frontend.semantic_gate,
+            max_yaw=lc.max_yaw,
+            min_inliers=lc.min_inliers,
+            min_inlier_fraction=lc.min_inlier_fraction,
+            max_hypotheses=lc.max_hypotheses,
+            rng=self._rng,
+            must_include=new_ids,
+            slack=lc.slack,
+            min_margin=lc.min_margin,
+        )
+        if corr is None:
+            return set(), []
+        return self._close_loop(corr)
+
+    def _close_loop(self, corr: Correction) -> tuple[set[int], list[int]]:
+        """Apply an accepted correction: the poses after the old landmarks were last seen
+        move by a share of it that grows with the path travelled (all of it from the first
+        recent landmark's birth on), the landmarks last seen there with their pose, each
+        recent landmark is merged into its old one, and the back-end is re-linearised at the
+        corrected estimate (:meth:`Backend.reinitialize`)."""
+        import gtsam
+
+        m = self.map
+        src = np.asarray([i for i, _ in corr.pairs], dtype=np.int64)
+        dst = np.asarray([j for _, j in corr.pairs], dtype=np.int64)
+        t_a = int(m.last_seen[dst].max())
+        t_s = int(m.created[src].min())
+        p_a, p_s = (float(v) for v in self._path_at(np.array([t_a, t_s])))
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(corr.transform))
+
+        def share(path: np.ndarray) -> np.ndarray:
+            return np.clip((path - p_a) / max(p_s - p_a, 1e-9), 0.0, 1.0)
+
+        def corrections(path: np.ndarray) -> np.ndarray:
+            return np.array([gtsam.Pose3.Expmap(a * xi).matrix() for a in share(path)])
+
+        frames, T_all = self.backend.trajectory()
+        after = frames > t_a
+        C_pose = corrections(self._path_at(frames[after]))
+        poses = {int(f): C @ T for f, C, T in zip(frames[after], C_pose, T_all[after], strict=True)}
+        active = m.active_ids()
+        moving = active[(m.last_seen[active] > t_a) & ~np.isin(active, dst)]
+        C_lm = corrections(self._path_at(m.last_seen[moving]))
+        p_back = self.backend.landmarks(moving) if len(moving) else np.zeros((0, 3))
+        p_new = np.einsum("nij,nj->ni", C_lm[:, :3, :3], p_back) + C_lm[:, :3, 3]
+        m.set_means(moving, p_new)
+        positions = {int(j): p for j, p in zip(moving, p_new, strict=True)}
+        for i, j in corr.pairs:
+            m.merge(i, j)
+            self.backend.merge_landmark(i, j)
+            positions.pop(i, None)
+            moved = self._by_landmark.pop(i, [])
+            for key in moved:
+                self.assignment[key] = j
+            self._by_landmark.setdefault(j, []).extend(moved)
+        m.flush()
+        self.backend.reinitialize(poses, positions)
+        self._T_prev = self.backend.pose(self.frames[-1])
+        self.counts["loop_closures"] += 1
+        self.loop_closures.append(
+            {
+                "frame": int(self.frames[-1]),
+                "inliers": len(corr.pairs),
+                "runner_up": corr.runner_up,
+                "hypotheses": corr.hypotheses,
+                "yaw": corr.yaw,
+                "displacement": corr.displacement,
+            }
+        )
+        return set(moving.tolist()) | set(dst.tolist()), [int(i) for i in src]
+
     def _expire(self, frame: int, T: np.ndarray) -> tuple[list[int], list[tuple[int, int]]]:
         """Discard tentative landmarks past their timeout (DESIGN.md §2.7)."""
         expired = self.map.age_tentative(frame, T, self.sensor)
@@ -499,5 +633,6 @@ class Estimator:
             extra={
                 "counts": {**self.counts, "qr_fallbacks": self.backend.qr_fallbacks},
                 "strategy": self.strategy.name,
+                "loop_closures": list(self.loop_closures),
             },
         )
