@@ -112,10 +112,11 @@ class LoopClosureConfig(_Section):
         "distinct one (repeated layouts give ties)",
     )
     min_inlier_fraction: float = Field(
-        0.0,
+        0.2,
         ge=0,
         le=1,
-        description="share of the recent landmarks with an old candidate that must agree",
+        description="share of the recent landmarks that must agree (at a revisit many of them "
+        "are the place's duplicates; a chance alignment explains a few of many)",
     )
     drift_fraction: float = Field(
         0.1,
@@ -138,6 +139,9 @@ class LoopClosureConfig(_Section):
     )
     max_yaw: float = Field(0.5, gt=0, le=3.1416, description="largest heading correction (rad)")
     max_hypotheses: int = Field(2000, ge=10, description="correction hypotheses scored per search")
+    max_sources: int = Field(
+        64, ge=2, description="recent landmarks considered per search (the most recently seen)"
+    )
 
 
 class BackendConfig(_Section):

@@ -20,7 +20,7 @@ from .backend import Backend
 from .config import Config, Strategy
 from .crp import log_new_likelihood
 from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
-from .landmarks import CONFIRMED, LandmarkMap
+from .landmarks import CONFIRMED, DISCARDED, LandmarkMap
 from .revisit import Correction, find_correction
 from .strategies import DetectionInput, FrameContext, Hypotheses, make_strategy
 from .types import (
@@ -408,21 +408,23 @@ class Estimator:
         if not cfg.landmarks.merge or self._oracle or not changed:
             return []
         m = self.map
-        a = m.a
-        sem_gate = cfg.frontend.semantic_gate
-        radius = float(np.sqrt(self.d2_max * 2.0 * m.max_covariance_eig))
+        max_eig = m.max_covariance_eig
         gone: list[int] = []
         for j in sorted(changed):
             if j in gone or not m.is_active(j):
                 continue
-            for k in m.index.query_ball(m.mean[j], radius):
-                k = int(k)
-                if k == j or not m.is_active(k):
-                    continue
-                d = m.mean[j] - m.mean[k]
-                if float(d @ np.linalg.solve(m.cov[j] + m.cov[k], d)) > self.d2_max:
-                    continue
-                if float(a[j] @ a[k]) / float(a[j].sum() * a[k].sum()) < sem_gate:
+            # D2 <= d2_max needs |d|^2 <= d2_max * lambda_max(Sigma_j + Sigma_k)
+            radius = float(np.sqrt(self.d2_max * (np.linalg.eigvalsh(m.cov[j])[-1] + max_eig)))
+            ks = np.asarray(m.index.query_ball(m.mean[j], radius), dtype=np.int64)
+            ks = ks[(ks != j) & (m.status[ks] != DISCARDED)]
+            if len(ks) == 0:
+                continue
+            cand = ks[self._merge_passes(j, ks)]
+            c = 0
+            while c < len(cand):
+                k = int(cand[c])
+                c += 1
+                if not m.is_active(k):  # merged away earlier in this loop
                     continue
                 fj = {f for f, _ in self._by_landmark.get(j, ())}
                 fk = {f for f, _ in self._by_landmark.get(k, ())}
@@ -442,6 +444,10 @@ class Estimator:
                 changed.add(keep)
                 if lose == j:
                     break
+                # j absorbed k and moved: test the rest of the ball against the new j
+                rest = ks[np.flatnonzero(ks == k)[0] + 1 :]
+                rest = rest[m.status[rest] != DISCARDED]
+                cand, c = rest[self._merge_passes(j, rest)], 0
         return gone
 
     def _path_at(self, frames: np.ndarray) -> np.ndarray:
@@ -471,6 +477,8 @@ class Estimator:
         since_born = now - self._path_at(m.created[active])
         since_seen = now - self._path_at(m.last_seen[active])
         src = active[(since_born <= window) & (m.n[active] >= lc.min_source_count - 1e-9)]
+        if len(src) > lc.max_sources:  # the most recently seen
+            src = src[np.argsort(-m.last_seen[src], kind="stable")[: lc.max_sources]]
         old = (since_seen > window) & (m.status[active] == CONFIRMED)
         dst = active[old]
         new_ids = src[m.last_seen[src] == self.frames[-1]]  # the evidence of the last frame
@@ -561,6 +569,18 @@ class Estimator:
             }
         )
         return set(moving.tolist()) | set(dst.tolist()), [int(i) for i in src]
+
+    def _merge_passes(self, j: int, ks: np.ndarray) -> np.ndarray:
+        """Which of ``ks`` pass ``j``'s joint gate for a merge (:meth:`_merge`), vectorised."""
+        m = self.map
+        if len(ks) == 0:
+            return np.zeros(0, dtype=bool)
+        d = m.mean[ks] - m.mean[j]
+        w = np.linalg.solve(m.cov[ks] + m.cov[j], d[..., None])[..., 0]
+        d2 = np.einsum("ni,ni->n", d, w)
+        a = m.a
+        sem = (a[ks] @ a[j]) / (a[ks].sum(axis=1) * a[j].sum())
+        return (d2 <= self.d2_max) & (sem >= self.config.frontend.semantic_gate)
 
     def _expire(self, frame: int, T: np.ndarray) -> tuple[list[int], list[tuple[int, int]]]:
         """Discard tentative landmarks past their timeout (DESIGN.md §2.7)."""

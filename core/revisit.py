@@ -94,6 +94,7 @@ def find_correction(
     min_inlier_fraction: float,
     max_hypotheses: int,
     rng: np.random.Generator,
+    max_candidates: int = 16,
     slack: float = 0.0,
     min_margin: int = 1,
     must_include: np.ndarray | None = None,
@@ -103,14 +104,16 @@ def find_correction(
 
     A source may pair with a target within ``dst_radius[j]`` (m: how far drift can have moved
     it) whose class distribution overlaps (``pi_src . pi_dst >= semantic_gate``, DESIGN.md
-    §2.1). A correction must pair at least ``min_inliers`` sources and at least
-    ``min_inlier_fraction`` of the sources that have a candidate at all: a wrong alignment
-    in a world of repeated objects explains a few landmarks, not most of the place. Hypotheses
-    are rotations of at most ``max_yaw``; at most ``max_hypotheses`` are
-    scored (a seeded random subset beyond that). With ``must_include`` (source ids), every
-    hypothesis uses at least one of them (new evidence since the last search). ``slack``
-    (m^2) is added isotropically to every pair's covariance: what the landmark covariances do
-    not say about the drift between the recent landmarks (the estimator passes twice its
+    §2.1); each source considers its ``max_candidates`` nearest targets. A correction must
+    pair at least ``min_inliers`` sources, at least ``min_inlier_fraction`` of all sources (a
+    revisited place is made of them; a chance alignment explains a few of many), and
+    ``min_margin`` more than any distinct correction (one that moves ``anchor`` by more than
+    the gate radius from where the best one does). Hypotheses
+    are rotations of at most ``max_yaw``; at most ``max_hypotheses`` are scored (a seeded
+    random subset beyond that). With ``must_include`` (source ids), every hypothesis uses at
+    least one of them (new evidence since the last search). ``slack`` (m^2) is added
+    isotropically to every pair's covariance: what the landmark covariances do not say about
+    the drift between the recent landmarks (the default is twice the default
     ``pose_inflation``, the slack of its own gate).
     """
     n_src, n_dst = len(src_ids), len(dst_ids)
@@ -118,22 +121,20 @@ def find_correction(
         return None
     # candidate pairs within the drift radius, semantically compatible
     tree = cKDTree(dst_mean)
-    lists = tree.query_ball_point(src_mean, r=float(dst_radius.max()))
-    pi_list, pj_list = [], []
-    for i, js in enumerate(lists):
-        if js:
-            pi_list.extend([i] * len(js))
-            pj_list.extend(js)
-    if not pi_list:
+    k = min(max_candidates, n_dst)
+    dist, idx = tree.query(src_mean, k=k, distance_upper_bound=float(dst_radius.max()))
+    dist, idx = dist.reshape(n_src, k), idx.reshape(n_src, k)
+    found = np.isfinite(dist)
+    if not found.any():
         return None
+    pi_list, pj_list = np.nonzero(found)[0], idx[found]
     PI, PJ = np.asarray(pi_list), np.asarray(pj_list)
     dist = np.linalg.norm(src_mean[PI] - dst_mean[PJ], axis=1)
     sem = np.einsum("pk,pk->p", src_pi[PI], dst_pi[PJ])
     keep = (dist <= dst_radius[PJ]) & (sem >= semantic_gate)
     PI, PJ = PI[keep], PJ[keep]
-    eligible = len(np.unique(PI))
-    need = max(min_inliers, int(np.ceil(min_inlier_fraction * eligible - 1e-9)))
-    if eligible < need or len(np.unique(PJ)) < min_inliers:
+    need = max(min_inliers, int(np.ceil(min_inlier_fraction * n_src - 1e-9)))
+    if len(np.unique(PI)) < need or len(np.unique(PJ)) < min_inliers:
         return None
     S = src_cov[PI] + dst_cov[PJ] + slack * np.eye(3)
     S_inv = np.linalg.inv(S)
