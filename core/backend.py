@@ -66,7 +66,13 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from .config import BackendConfig
-from .factors import FactorError, MaxMixtureFactor, MixtureComponent, semantic_components
+from .factors import (
+    FactorError,
+    MaxMixtureFactor,
+    MixtureComponent,
+    linearize_many,
+    semantic_components,
+)
 from .types import Odometry
 
 _LANDMARK_CHR = ord("l")
@@ -727,8 +733,8 @@ class Backend:
                         values.insert(key, isam.calculateEstimatePose3(key))
                     else:
                         values.insert(key, theta.atPose3(key))
-        for entry in todo:
-            lin = entry.semantic.state.linearize(values)
+        lins = linearize_many([e.semantic.state for e in todo], values)
+        for entry, lin in zip(todo, lins, strict=True):
             entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
             self._count(lin.keys, +1)
 
@@ -798,11 +804,13 @@ class Backend:
         est = self._current_estimate()
         n_semantic = 0
         if self.linearize_in_python:
-            for entry in self._entries.values():
-                if entry.semantic is not None:
-                    lin = entry.semantic.state.linearize(self._working_values(est, entry.keys))
-                    entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
-                    n_semantic += 1
+            semantic = [e for e in self._entries.values() if e.semantic is not None]
+            for entry in semantic:
+                self._working_values(est, entry.keys)
+            lins = linearize_many([e.semantic.state for e in semantic], est)
+            for entry, lin in zip(semantic, lins, strict=True):
+                entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
+            n_semantic = len(semantic)
         self._isam_count = {}
         for entry in self._entries.values():
             self._count(entry.isam_keys, +1)

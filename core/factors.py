@@ -64,25 +64,37 @@ class MixtureComponent(NamedTuple):
     covariance: np.ndarray
 
 
+def _checked_rows(k: int, landmark: int, covariance: np.ndarray) -> tuple[np.ndarray, list]:
+    """``covariance`` as a float array and its rows as lists, checked finite, 3x3 and
+    symmetric (plain-float checks: numpy's per-call overhead dominates at this size)."""
+    R = np.asarray(covariance, dtype=float)
+    rows = R.tolist() if R.shape == (3, 3) else None
+    if rows is None or not all(map(math.isfinite, rows[0] + rows[1] + rows[2])):
+        raise FactorError(f"component {k} (landmark {landmark}): covariance must be finite 3x3")
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = rows
+    tol = 1e-9 * max(1.0, abs(a00), abs(a11), abs(a22))
+    if abs(a01 - a10) > tol or abs(a02 - a20) > tol or abs(a12 - a21) > tol:
+        raise FactorError(f"component {k} (landmark {landmark}): covariance is not symmetric")
+    return R, rows
+
+
 def _check_component(k: int, comp: MixtureComponent) -> tuple[int, float, np.ndarray]:
     landmark, weight, covariance = comp
     w = float(weight)
     if not (math.isfinite(w) and w > 0.0):
         raise FactorError(f"component {k} (landmark {landmark}): weight must be > 0, got {w}")
-    R = np.asarray(covariance, dtype=float)
-    if R.shape != (3, 3) or not np.isfinite(R).all():
-        raise FactorError(f"component {k} (landmark {landmark}): covariance must be finite 3x3")
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = R.tolist()
-    tol = 1e-9 * max(1.0, abs(a00), abs(a11), abs(a22))
-    if abs(a01 - a10) > tol or abs(a02 - a20) > tol or abs(a12 - a21) > tol:
-        raise FactorError(f"component {k} (landmark {landmark}): covariance is not symmetric")
+    R, _ = _checked_rows(k, landmark, covariance)
     return int(landmark), w, R
 
 
-def _cholesky3(covariance: np.ndarray) -> tuple[float, float, float, float, float, float]:
-    """Lower Cholesky factor of a symmetric 3x3 matrix, entries ``(l00, l10, l11, l20, l21,
-    l22)``, in closed form (LAPACK's per-call overhead dominates at this size)."""
-    (a00, _, _), (a10, a11, _), (a20, a21, a22) = np.asarray(covariance, dtype=float).tolist()
+def _cholesky3(
+    covariance: np.ndarray | list,
+) -> tuple[float, float, float, float, float, float]:
+    """Lower Cholesky factor of a symmetric 3x3 matrix (an array or its rows as lists),
+    entries ``(l00, l10, l11, l20, l21, l22)``, in closed form (LAPACK's per-call overhead
+    dominates at this size)."""
+    rows = covariance if isinstance(covariance, list) else np.asarray(covariance, float).tolist()
+    (a00, _, _), (a10, a11, _), (a20, a21, a22) = rows
     tiny = 1e-300
     if not a00 > tiny:
         raise FactorError("covariance is not positive definite")
@@ -206,7 +218,8 @@ class MaxMixtureFactor:
         decouple_pose: bool = False,
     ) -> None:
         z = np.asarray(z, dtype=float)
-        if z.shape != (3,) or not np.all(np.isfinite(z)):
+        z_tuple = tuple(z.tolist()) if z.shape == (3,) else ()
+        if not z_tuple or not all(map(math.isfinite, z_tuple)):
             raise FactorError(f"frame {frame}: measurement z must be a finite (3,) vector")
         if not components:
             raise FactorError(f"frame {frame}: a max-mixture factor needs at least one component")
@@ -222,9 +235,9 @@ class MaxMixtureFactor:
             j, w, R = comp
             entry = factored.get(id(R))
             if entry is None:
-                _, _, Rm = _check_component(k, MixtureComponent(j, 1.0, R))
+                Rm, rows = _checked_rows(k, j, R)
                 try:
-                    l00, l10, l11, l20, l21, l22 = _cholesky3(Rm)
+                    l00, l10, l11, l20, l21, l22 = _cholesky3(rows)
                 except FactorError as exc:
                     raise FactorError(f"frame {frame}: {exc}") from exc
                 w00, w11, w22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
@@ -252,7 +265,7 @@ class MaxMixtureFactor:
         self.landmarks = tuple(landmarks)
         self.c = c
         self._z = z
-        self._z_tuple = tuple(z.tolist())
+        self._z_tuple = z_tuple
         self._extra = tuple(math.sqrt(2.0 * (ck - c_min)) for ck in c_list)
         self._scalars = tuple(scalars)
         self._decouple = bool(decouple_pose)
@@ -407,6 +420,105 @@ class LinearizedMixture(NamedTuple):
     factor: gtsam.LinearContainerFactor
     keys: tuple[int, ...]
     winner: int
+
+
+_BATCH_MIN = 8  # below this many factors the per-factor path is faster
+
+
+def linearize_many(
+    states: Sequence[MaxMixtureFactor], values: gtsam.Values
+) -> list[LinearizedMixture]:
+    """:meth:`MaxMixtureFactor.linearize` of many factors at one ``values``, the arithmetic
+    vectorised over every component of every factor (the same operations in the same order
+    as the per-factor path, so the same numbers); only the GTSAM factors are built one by
+    one. What :meth:`.Backend.finalize` and each update's pending factors use."""
+    n = len(states)
+    if n < _BATCH_MIN:
+        return [st.linearize(values) for st in states]
+    sizes = [len(st._scalars) for st in states]
+    tab = np.array([row for st in states for row in st._scalars])  # (C, 8): s, W, c
+    fidx = np.repeat(np.arange(n), sizes)
+    ckeys = [st._lkeys[int(row[0])] for st in states for row in st._scalars]
+    xkeys = [st._xkey for st in states]
+    # one matrix per distinct pose, one point per distinct landmark
+    pose_row: dict[int, int] = {}
+    mats = []
+    for key in xkeys:
+        if key not in pose_row:
+            pose_row[key] = len(mats)
+            mats.append(values.atPose3(key).matrix())
+    lm_row: dict[int, int] = {}
+    pts = []
+    for key in ckeys:
+        if key not in lm_row:
+            lm_row[key] = len(pts)
+            pts.append(values.atPoint3(key))
+    M = np.array(mats)[[pose_row[k] for k in xkeys]]  # (n, 4, 4)
+    P = np.array(pts)[[lm_row[k] for k in ckeys]]  # (C, 3)
+    Mc = M[fidx]
+    dx, dy, dz = (P[:, i] - Mc[:, i, 3] for i in range(3))
+    qx = Mc[:, 0, 0] * dx + Mc[:, 1, 0] * dy + Mc[:, 2, 0] * dz
+    qy = Mc[:, 0, 1] * dx + Mc[:, 1, 1] * dy + Mc[:, 2, 1] * dz
+    qz = Mc[:, 0, 2] * dx + Mc[:, 1, 2] * dy + Mc[:, 2, 2] * dz
+    z = np.array([st._z_tuple for st in states])[fidx]
+    e0, e1, e2 = qx - z[:, 0], qy - z[:, 1], qz - z[:, 2]
+    w00, w10, w11, w20, w21, w22 = (tab[:, i] for i in range(1, 7))
+    a = w00 * e0
+    b = w10 * e0 + w11 * e1
+    d = w20 * e0 + w21 * e1 + w22 * e2
+    cost = 0.5 * (a * a + b * b + d * d) + tab[:, 7]
+    # the winner of each factor: its first component of smallest cost
+    starts = np.cumsum([0, *sizes[:-1]])
+    is_min = cost == np.minimum.reduceat(cost, starts)[fidx]
+    cand = np.flatnonzero(is_min)
+    win = cand[np.unique(fidx[cand], return_index=True)[1]]  # (n,) component rows
+    extra = [x for st in states for x in st._extra]
+    k_local = (win - starts).tolist()
+    # whitened Jacobians of the winners (as MaxMixtureFactor._jacobians)
+    W = tab[win]
+    v00, v10, v11, v20, v21, v22 = (W[:, i] for i in range(1, 7))
+    ux, uy, uz = qx[win], qy[win], qz[win]
+    zero = np.zeros(n)
+    J_pose = np.stack(
+        [
+            np.stack([zero, -v00 * uz, v00 * uy, -v00, zero, zero], axis=1),
+            np.stack(
+                [v11 * uz, -v10 * uz, v10 * uy - v11 * ux, -v10, -v11, zero], axis=1
+            ),
+            np.stack(
+                [
+                    v21 * uz - v22 * uy,
+                    v22 * ux - v20 * uz,
+                    v20 * uy - v21 * ux,
+                    -v20,
+                    -v21,
+                    -v22,
+                ],
+                axis=1,
+            ),
+            np.zeros((n, 6)),
+        ],
+        axis=1,
+    )
+    R = M[:, :3, :3]
+    J_point = np.zeros((n, 4, 3))
+    J_point[:, 0] = v00[:, None] * R[:, :, 0]
+    J_point[:, 1] = v10[:, None] * R[:, :, 0] + v11[:, None] * R[:, :, 1]
+    J_point[:, 2] = (
+        v20[:, None] * R[:, :, 0] + v21[:, None] * R[:, :, 1] + v22[:, None] * R[:, :, 2]
+    )
+    rhs = np.stack([-a[win], -b[win], -d[win], -np.array(extra)[win]], axis=1)
+    out: list[LinearizedMixture] = []
+    for i, st in enumerate(states):
+        lkey = ckeys[win[i]]
+        if st._decouple:
+            keys: tuple[int, ...] = (lkey,)
+            jf = gtsam.JacobianFactor(lkey, J_point[i], rhs[i], _UNIT4)
+        else:
+            keys = (st._xkey, lkey)
+            jf = gtsam.JacobianFactor(st._xkey, J_pose[i], lkey, J_point[i], rhs[i], _UNIT4)
+        out.append(LinearizedMixture(gtsam.LinearContainerFactor(jf, values), keys, k_local[i]))
+    return out
 
 
 def max_mixture_factor(
