@@ -20,7 +20,7 @@ from .backend import Backend
 from .config import Config, Strategy
 from .crp import log_new_likelihood
 from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
-from .landmarks import CONFIRMED, LandmarkMap
+from .landmarks import CONFIRMED, DISCARDED, LandmarkMap
 from .strategies import DetectionInput, FrameContext, Hypotheses, make_strategy
 from .types import (
     AssociationRecord,
@@ -387,46 +387,89 @@ class Estimator:
         ``pi_j . pi_k`` at least ``semantic_gate``) and they were observed together in at most
         ``merge_max_coobserved`` of the smaller one's frames (one object appears once per
         frame, §2.6, so co-observed landmarks are distinct objects). The landmark with the
-        smaller soft count is folded into the other. Returns the ids merged away."""
+        smaller soft count is folded into the other. Returns the ids merged away.
+
+        The landmarks are taken in id order, each one's neighbours in id order; the two gate
+        tests run vectorised over a landmark's neighbours (:meth:`_merge_partners`), again
+        after each merge that keeps it. Neighbours come from one batched index query until
+        the first merge of the frame moves a landmark, then from a fresh query per landmark.
+        """
         cfg = self.config
         if not cfg.landmarks.merge or self._oracle or not changed:
             return []
         m = self.map
-        a = m.a
-        sem_gate = cfg.frontend.semantic_gate
         radius = float(np.sqrt(self.d2_max * 2.0 * m.max_covariance_eig))
+        order = [j for j in sorted(changed) if m.is_active(j)]
+        if not order:
+            return []
+        # a superset of each ball (``radius`` bounds |mu_j - mu_k| within the geometric gate)
+        batch = m.index.query_ball_many(m.mean[order], np.full(len(order), radius))
+        counts = [len(b) for b in batch]
+        if not sum(counts):
+            return []
+        js = np.repeat(np.asarray(order, dtype=np.int64), counts)
+        ok_all = self._merge_partners(js, np.concatenate(batch))
+        if not ok_all.any():
+            return []
+        first = np.split(ok_all, np.cumsum(counts)[:-1])
         gone: list[int] = []
-        for j in sorted(changed):
+        for j, near, ok in zip(order, batch, first, strict=True):
             if j in gone or not m.is_active(j):
                 continue
-            for k in m.index.query_ball(m.mean[j], radius):
-                k = int(k)
-                if k == j or not m.is_active(k):
-                    continue
-                d = m.mean[j] - m.mean[k]
-                if float(d @ np.linalg.solve(m.cov[j] + m.cov[k], d)) > self.d2_max:
-                    continue
-                if float(a[j] @ a[k]) / float(a[j].sum() * a[k].sum()) < sem_gate:
-                    continue
-                fj = {f for f, _ in self._by_landmark.get(j, ())}
-                fk = {f for f, _ in self._by_landmark.get(k, ())}
-                both = len(fj & fk)
-                if both > cfg.landmarks.merge_max_coobserved * max(1, min(len(fj), len(fk))):
-                    continue
+            if gone:  # a merge moved landmarks: query afresh
+                near = np.sort(m.index.query_ball(m.mean[j], radius))
+                ok = None
+            while len(near):
+                if ok is None:
+                    ok = self._merge_partners(np.full(len(near), j), near)
+                hit = None
+                for i in np.flatnonzero(ok).tolist():
+                    k = int(near[i])
+                    fj = {f for f, _ in self._by_landmark.get(j, ())}
+                    fk = {f for f, _ in self._by_landmark.get(k, ())}
+                    both = len(fj & fk)
+                    if both <= cfg.landmarks.merge_max_coobserved * max(1, min(len(fj), len(fk))):
+                        hit = i
+                        break
+                if hit is None:
+                    break
+                k = int(near[hit])
                 keep, lose = (j, k) if (m.n[j], -j) >= (m.n[k], -k) else (k, j)
-                m.merge(lose, keep)
-                m.flush()
-                self.backend.merge_landmark(lose, keep)
-                moved = self._by_landmark.pop(lose, [])
-                for key in moved:
-                    self.assignment[key] = keep
-                self._by_landmark.setdefault(keep, []).extend(moved)
-                self.counts["merged"] += 1
+                self._merge_pair(lose, keep)
                 gone.append(lose)
                 changed.add(keep)
                 if lose == j:
                     break
+                near, ok = near[hit + 1 :], None  # j moved: test the rest again
         return gone
+
+    def _merge_partners(self, j: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """Which pairs ``(j[i], k[i])`` pass both gate tests of :meth:`_merge` (``k`` active
+        and not ``j``), vectorised over the pairs; boolean (len(k),)."""
+        m = self.map
+        ok = (k != j) & (m.status[k] != DISCARDED)
+        if not ok.any():
+            return ok
+        j, k = j[ok], k[ok]
+        d = m.mean[j] - m.mean[k]
+        x = np.linalg.solve(m.cov[j] + m.cov[k], d[..., None])[..., 0]
+        geo = np.einsum("ni,ni->n", d, x) <= self.d2_max
+        a = m.a
+        sem = np.einsum("nc,nc->n", a[j], a[k]) / (a[j].sum(axis=1) * a[k].sum(axis=1))
+        ok[ok] = geo & (sem >= self.config.frontend.semantic_gate)
+        return ok
+
+    def _merge_pair(self, lose: int, keep: int) -> None:
+        """Fold landmark ``lose`` into ``keep``: map, back-end, assignments."""
+        m = self.map
+        m.merge(lose, keep)
+        m.flush()
+        self.backend.merge_landmark(lose, keep)
+        moved = self._by_landmark.pop(lose, [])
+        for key in moved:
+            self.assignment[key] = keep
+        self._by_landmark.setdefault(keep, []).extend(moved)
+        self.counts["merged"] += 1
 
     def _expire(self, frame: int, T: np.ndarray) -> tuple[list[int], list[tuple[int, int]]]:
         """Discard tentative landmarks past their timeout (DESIGN.md §2.7)."""
