@@ -257,6 +257,10 @@ class Backend:
         """Active factors (submitted or pending)."""
         return len(self._entries)
 
+    def num_pending(self) -> int:
+        """Factors added or re-built since the last :meth:`update` (not yet in iSAM2)."""
+        return len(self._pending)
+
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
         """All active factors as one nonlinear graph (semantic factors as their exact
         ``CustomFactor``), for a batch solve or debugging."""
@@ -766,7 +770,9 @@ class Backend:
         self._estimate = self._delta = None
         try:
             self._isam_updates += 1
-            result = self._isam.update(graph, new_values, self._pending_remove)
+            result = self._isam.update(
+                graph, new_values, self._pending_remove, self._constrained_keys()
+            )
             indices = list(result.getNewFactorsIndices())
             self._solve_delta()
         except RuntimeError as exc:
@@ -789,6 +795,18 @@ class Backend:
         self._removed_since_update.clear()
         self.relinearized.append(refreshed)
         return refreshed
+
+    def _constrained_keys(self) -> gtsam.KeyGroupMap | None:
+        """Only the newest pose is constrained to the end of the elimination order when it
+        enters iSAM2 in this update. iSAM2's default constrains *every* variable of the new
+        factors, which for an update carrying several frames (``update_every`` > 1) puts all
+        the landmarks they observe at the root and made each update five to ten times
+        slower on ``sim:office`` (docs/benchmarks.md, "Back-end update schedule")."""
+        if not self._pose_pending:
+            return None
+        groups = gtsam.KeyGroupMap()
+        groups.insert2(X(self._frames[-1]), 1)
+        return groups
 
     def _solve_delta(self) -> None:
         """Back-substitute now (with QR, iSAM2 reports an indeterminate system here, not in

@@ -107,6 +107,25 @@ class BackendConfig(_Section):
     final_max_iterations: int = Field(20, ge=0)
     final_tolerance: float = Field(1e-5, gt=0, description="m/rad change that ends iteration")
     recovery_prior_sigma: float = Field(10.0, gt=0, description="weak prior used on recovery")
+    update_every: int = Field(
+        1,
+        ge=1,
+        description="submit the pending factors to iSAM2 every this many frames (1: every "
+        "frame); in between, poses are predicted by odometry and the front-end gates "
+        "against its closed-form means (DESIGN.md §3; docs/benchmarks.md measures it)",
+    )
+    update_on_revisit: int = Field(
+        20,
+        ge=0,
+        description="also update in a frame that re-observes a landmark unseen for at least "
+        "this many frames (a revisit: the correction it brings reaches the next pose "
+        "prediction at once); 0: never",
+    )
+    update_max_pending: int = Field(
+        200,
+        ge=1,
+        description="also update once this many semantic factors are pending",
+    )
     factorization: Literal["AUTO", "CHOLESKY", "QR"] = Field(
         "AUTO",
         description="iSAM2 factorisation; AUTO: Cholesky, QR from the first indeterminate system",

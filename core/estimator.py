@@ -63,6 +63,7 @@ class Estimator:
         self.strategy = make_strategy(config)
         self.d2_max = gate_threshold(fe.gate_probability)
         self.log_new = log_new_likelihood(fe.sigma_new, self.K)
+        self._log_K = float(np.log(self.K))
         self.confusion = None if fe.confusion is None else np.asarray(fe.confusion, dtype=float)
         if self.confusion is not None and self.confusion.shape != (self.K, self.K):
             raise EstimatorError(
@@ -82,7 +83,11 @@ class Estimator:
         self.skipped = 0
         self.assignment: dict[tuple[int, int], int | None] = {}
         self._by_landmark: dict[int, list[tuple[int, int]]] = {}
-        self._traj = np.zeros((0, 4, 4))
+        self._traj = np.zeros((0, 4, 4))  # poses as reported at the last update
+        self._traj_tail: list[np.ndarray] = []  # poses reported since (predictions)
+        self._last_update = -1  # frame of the last back-end update
+        self._revisit = False  # this frame re-observed a landmark after a long absence
+        self._P_prev: np.ndarray | None = None  # predicted covariance of a pending pose
         self._t_start: float | None = None
         self._frame_gates: list[GateResult] = []
         self.counts = {"ambiguous": 0, "tempered": 0, "births": 0, "discarded": 0, "merged": 0}
@@ -148,7 +153,10 @@ class Estimator:
 
         P_pred = None
         needs_P = getattr(self.strategy, "needs_pose_covariance", False)
-        if not first and (needs_P or self.config.frontend.pose_uncertainty):
+        if first:  # X(0)'s prior, what iSAM2's marginal would give before any update
+            be = self.config.backend
+            self._P_prev = np.diag([be.prior_sigma_rot**2] * 3 + [be.prior_sigma_trans**2] * 3)
+        elif needs_P or self.config.frontend.pose_uncertainty:
             P_pred = self._predicted_covariance(frame)
         dets = self._prepare(
             frame, T_pred, P_pred if self.config.frontend.pose_uncertainty else None
@@ -175,18 +183,13 @@ class Estimator:
         removed = merged + removed
         t1 = time.perf_counter()
 
-        self.backend.update()
-        T_cur = self.backend.pose(frame.index)
-        changed.update(self._follow(T_cur).tolist())
-        frames, T_all = self.backend.trajectory()
-        n_old = len(self._traj)
-        moved = (
-            np.flatnonzero(np.max(np.abs(T_all[:n_old] - self._traj), axis=(1, 2)) > 1e-6)
-            if n_old
-            else np.zeros(0, dtype=np.int64)
-        )
-        moved = np.append(moved, np.arange(n_old, len(T_all)))
-        self._traj = T_all
+        if self._update_due(frame.index):
+            changed_frames, changed_poses, T_cur = self._update_backend(frame.index, changed)
+        else:  # the odometry prediction stands until the next update (DESIGN.md §3)
+            T_cur = T_pred
+            self._traj_tail.append(T_pred)
+            changed_frames = np.array([frame.index], dtype=np.int64)
+            changed_poses = T_pred[None]
         t2 = time.perf_counter()
 
         self._T_prev = T_cur
@@ -206,25 +209,74 @@ class Estimator:
             associations=tuple(records),
             landmarks_changed=tuple(self.map.state(j) for j in sorted(changed)),
             landmarks_removed=tuple(removed),
-            changed_frames=frames[moved],
-            changed_poses=T_all[moved],
+            changed_frames=changed_frames,
+            changed_poses=changed_poses,
             timings=Timings(fe_ms, be_ms),
             skipped_detections=frame.skipped_detections,
             backend_recoveries=self.backend.recoveries,
             rejected=tuple(rejected),
         )
 
+    def _update_due(self, frame: int) -> bool:
+        """The back-end update schedule (``backend.update_every``, ``update_on_revisit``,
+        ``update_max_pending``): iSAM2 takes the pending factors every ``update_every``
+        frames, and at once in a frame that re-observes a landmark after a long absence (a
+        revisit, whose correction should reach the next pose prediction) or when many
+        factors are pending. Between updates the pose is the odometry prediction from the
+        last estimate and the front-end gates against its closed-form means (DESIGN.md §2,
+        §3); :meth:`finish` submits whatever is pending before converging."""
+        cfg = self.config.backend
+        revisit, self._revisit = self._revisit, False
+        return (
+            frame - self._last_update >= cfg.update_every
+            or revisit
+            or self.backend.num_pending() >= cfg.update_max_pending
+        )
+
+    def _update_backend(
+        self, frame: int, changed: set[int]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One iSAM2 update; the front-end means near the robot follow the back-end. Returns
+        the frames whose reported pose changed (every pose reported since the last update
+        included), their poses, and the current pose."""
+        self.backend.update()
+        self._last_update = frame
+        self._P_prev = None
+        T_cur = self.backend.pose(frame)
+        changed.update(self._follow(T_cur).tolist())
+        frames, T_all = self.backend.trajectory()
+        reported = (
+            np.concatenate([self._traj, np.asarray(self._traj_tail)])
+            if self._traj_tail
+            else self._traj
+        )
+        n_old = len(reported)
+        moved = (
+            np.flatnonzero(np.max(np.abs(T_all[:n_old] - reported), axis=(1, 2)) > 1e-6)
+            if n_old
+            else np.zeros(0, dtype=np.int64)
+        )
+        moved = np.append(moved, np.arange(n_old, len(T_all)))
+        self._traj = T_all
+        self._traj_tail = []
+        return frames[moved], T_all[moved], T_cur
+
     def _predicted_covariance(self, frame: Frame) -> np.ndarray | None:
         """Marginal covariance of the previous pose from iSAM2, propagated through the
-        odometry: ``Ad(T_delta^-1) P Ad^T + Q`` (tangent order rx..tz)."""
+        odometry: ``Ad(T_delta^-1) P Ad^T + Q`` (tangent order rx..tz). When the previous
+        pose has not reached iSAM2 yet (the update schedule), its own prediction is
+        propagated instead."""
         import gtsam
 
-        try:
-            P = self.backend.isam.marginalCovariance(gtsam.symbol("x", self._last_frame))
-        except RuntimeError:
-            return None
+        P = self._P_prev
+        if P is None:
+            try:
+                P = self.backend.isam.marginalCovariance(gtsam.symbol("x", self._last_frame))
+            except (RuntimeError, IndexError):  # GTSAM: the key is not in the Bayes tree
+                return None
         Ad = gtsam.Pose3(frame.odometry.T_prev_curr).inverse().AdjointMap()
-        return Ad @ P @ Ad.T + frame.odometry.covariance
+        self._P_prev = Ad @ P @ Ad.T + frame.odometry.covariance
+        return self._P_prev
 
     def _prepare(
         self, frame: Frame, T: np.ndarray, P: np.ndarray | None = None
@@ -285,40 +337,46 @@ class Estimator:
         )
 
     def _apply(self, frame: int, h: Hypotheses, changed: set[int]) -> AssociationRecord:
+        """Birth or closed-form update (DESIGN.md §2.6) and the semantic factor (§3) of one
+        decision; returns its record (§2.8). Per-detection work on plain lists: numpy's
+        per-call overhead dominates at a handful of candidates."""
         det = h.det
         cfg = self.config
         if h.reject:
             self.assignment[(frame, det.index)] = None
             return self._record(frame, h, Decision.REJECTED, None)
-        dom = h.dominant
+        weights = h.weights.tolist()
+        cand = h.cand.tolist()
+        k_dom = max(range(len(weights)), key=weights.__getitem__)  # the first largest
         floor = cfg.backend.null_weight_floor
-        if dom is None:
+        new_w = weights[-1]
+        if k_dom == len(cand):  # "new" wins
             j = self.map.birth(det.zw, det.Rw, det.s, frame, det.index)
             self.counts["births"] += 1
             if self._oracle and det.gt_landmark is not None:
                 self.gt_to_landmark[det.gt_landmark] = j
             self.backend.add_landmark(j, det.zw)
-            components = [(j, max(h.new_weight, floor))]
+            components = [(j, max(new_w, floor))]
             null_w = floor
             decision = Decision.NEW
         else:
-            j = dom
-            w = h.weights[:-1]
-            kept = np.flatnonzero(w >= cfg.frontend.min_component_weight)
+            j = cand[k_dom]
+            gap = cfg.backend.update_on_revisit
+            if gap and frame - int(self.map.last_seen[j]) >= gap:
+                self._revisit = True
+            w_min = cfg.frontend.min_component_weight
+            kept = [k for k in range(len(cand)) if weights[k] >= w_min]
             if self.strategy.soft_update:
                 for k in kept:
-                    self.map.update(
-                        int(h.cand[k]), det.zw, det.Rw_inv, det.s, float(w[k]), frame, det.index
-                    )
-                    changed.add(int(h.cand[k]))
+                    lm = cand[k]
+                    self.map.update(lm, det.zw, det.Rw_inv, det.s, weights[k], frame, det.index)
+                    changed.add(lm)
             else:
                 self.map.update(j, det.zw, det.Rw_inv, det.s, 1.0, frame, det.index)
-                changed.add(j)
-            k_dom = int(np.flatnonzero(h.cand == j)[0])
-            components = [(j, float(w[k_dom]))]
+            components = [(j, weights[k_dom])]
             if self.strategy.mixture_factor:
-                components += [(int(h.cand[k]), float(w[k])) for k in kept if k != k_dom]
-            null_w = max(h.new_weight, floor)
+                components += [(cand[k], weights[k]) for k in kept if k != k_dom]
+            null_w = max(new_w, floor)
             decision = Decision.EXISTING
         changed.add(j)
         self.backend.add_semantic_factor(
@@ -341,28 +399,31 @@ class Estimator:
     def _record(
         self, frame: int, h: Hypotheses, decision: Decision, landmark: int | None
     ) -> AssociationRecord:
-        prior = np.exp(h.log_prior)
+        prior = np.exp(h.log_prior).tolist()
+        post = h.posterior.tolist()
+        weights = h.weights.tolist()
         cands = [
-            Candidate(
-                landmark=int(h.cand[k]),
-                d2=float(h.d2[k]),
-                prior=float(prior[k]),
-                log_geometric=float(h.log_geo[k]),
-                log_semantic=float(h.log_sem[k]),
-                posterior=float(h.posterior[k]),
-                tempered_posterior=float(h.weights[k]),
+            Candidate(j, d2, pr, lg, ls, po, w)
+            for j, d2, pr, lg, ls, po, w in zip(
+                h.cand.tolist(),
+                h.d2.tolist(),
+                prior,
+                h.log_geo.tolist(),
+                h.log_sem.tolist(),
+                post,
+                weights,
+                strict=False,  # the (C + 1,) arrays end with "new", appended below
             )
-            for k in range(len(h.cand))
         ]
         cands.append(
             Candidate(
                 landmark=None,
                 d2=float("nan"),
-                prior=float(prior[-1]),
-                log_geometric=float(h.log_lik[-1] + np.log(self.K)),
-                log_semantic=float(-np.log(self.K)),
-                posterior=float(h.posterior[-1]),
-                tempered_posterior=float(h.weights[-1]),
+                prior=prior[-1],
+                log_geometric=float(h.log_lik[-1]) + self._log_K,
+                log_semantic=-self._log_K,
+                posterior=post[-1],
+                tempered_posterior=weights[-1],
             )
         )
         return AssociationRecord(

@@ -129,3 +129,91 @@ def test_pose_uncertainty_adds_the_propagated_pose_covariance(small) -> None:
         np.testing.assert_allclose(b.zw, a.zw)
     out = run(small, build_config(overrides=["frontend.pose_uncertainty=true"]))
     assert out.metrics["association_accuracy"] > 0.9
+
+
+# ---------------------------------------------------------------------- update schedule
+def _steps_with_update(est: Estimator, frames) -> list[int]:
+    """Step through ``frames``; the frames in which the back-end was updated."""
+    updated = []
+    for frame in frames:
+        n = len(est.backend.update_ms)
+        est.step(frame)
+        if len(est.backend.update_ms) > n:
+            updated.append(frame.index)
+    return updated
+
+
+def test_update_schedule_predicts_by_odometry_between_updates(small) -> None:
+    """``backend.update_every`` K: iSAM2 takes the pending factors every K frames; in between
+    a step reports the odometry prediction from the last estimate (and only its own frame);
+    replaying the reported poses always gives the back-end's trajectory (DESIGN.md §3)."""
+    K = 4
+    cfg = build_config(overrides={"backend.update_every": K, "backend.update_on_revisit": 0})
+    est = Estimator(cfg, small.class_names, small.sensor)
+    T_prev = None
+    last_update = -1
+    reported: dict[int, np.ndarray] = {}
+    for frame in small:
+        n = len(est.backend.update_ms)
+        res = est.step(frame)
+        odo = frame.odometry.T_prev_curr
+        if len(est.backend.update_ms) == n:
+            expected = odo if T_prev is None else T_prev @ odo
+            np.testing.assert_allclose(res.T_world_body, expected, atol=1e-12)
+            assert res.changed_frames.tolist() == [frame.index]
+        else:
+            assert frame.index - last_update == K
+            last_update = frame.index
+        np.testing.assert_allclose(res.T_world_body, res.changed_poses[-1])
+        reported.update(zip(res.changed_frames.tolist(), res.changed_poses, strict=True))
+        frames, T_all = est.backend.trajectory()
+        assert sorted(reported) == frames.tolist()
+        np.testing.assert_allclose(np.array([reported[f] for f in frames]), T_all, atol=1e-5)
+        T_prev = res.T_world_body
+    assert len(est.backend.update_ms) == len(small) // K
+
+
+def test_update_schedule_converges_to_the_every_frame_result(small) -> None:
+    """The exported (converged) estimate with K > 1 matches K = 1 closely: finish() submits
+    what is pending and iterates to convergence either way (DESIGN.md §3)."""
+    one = run(small, build_config(overrides={"backend.update_every": 1}))
+    many = run(small, build_config(overrides={"backend.update_every": 5}))
+    t1, t5 = one.summary.trajectory[:, :3, 3], many.summary.trajectory[:, :3, 3]
+    assert np.abs(t1 - t5).max() < 0.01
+    assert abs(one.metrics["ate_rmse"] - many.metrics["ate_rmse"]) < 0.002
+    assert abs(one.metrics["num_landmarks"] - many.metrics["num_landmarks"]) <= 1
+    assert many.metrics["landmark_f1"] >= one.metrics["landmark_f1"] - 0.02
+
+
+def _still_frames(n: int, seen: set[int]) -> list:
+    """A robot standing still that sees one object at (2, 0, 0) in the frames ``seen``."""
+    from bpda_slam.core.types import Detection, Frame, Odometry
+
+    frames = []
+    for t in range(n):
+        dets = ()
+        if t in seen:
+            dets = (Detection(np.array([2.0, 0, 0]), 0.01 * np.eye(3), np.array([0.9, 0.1])),)
+        odo = Odometry(np.eye(4), 1e-4 * np.eye(6))
+        frames.append(Frame(index=t, stamp=0.1 * t, odometry=odo, detections=dets))
+    return frames
+
+
+def test_update_is_forced_by_a_revisit_or_many_pending_factors() -> None:
+    """A frame that re-observes a landmark unseen for ``update_on_revisit`` frames updates the
+    back-end at once; so does a pending count reaching ``update_max_pending``."""
+    frames = _still_frames(40, {0, 1, 2, 3, 4, 30})
+    classes = ("chair", "table")
+    for gap, expected in ((20, [30]), (0, []), (27, [])):
+        cfg = build_config(
+            overrides={"backend.update_every": 1000, "backend.update_on_revisit": gap}
+        )
+        assert _steps_with_update(Estimator(cfg, classes), frames) == expected, gap
+    cfg = build_config(
+        overrides={"backend.update_every": 1000, "backend.update_max_pending": 10}
+    )
+    est = Estimator(cfg, classes)
+    updated = _steps_with_update(est, frames)
+    assert updated and est.backend.num_pending() < 10
+    out = est.finish()  # the pending rest is submitted and converged
+    assert len(out.frames) == 40 and est.backend.num_pending() == 0
