@@ -103,12 +103,17 @@ class BackendConfig(_Section):
     relinearize_threshold: float = Field(
         0.1, gt=0, description="iSAM2 relinearisation threshold (GTSAM's default)"
     )
-    relinearize_skip: int = Field(10, ge=1, description="iSAM2 relinearizeSkip (GTSAM's default)")
+    relinearize_skip: int = Field(
+        1,
+        ge=1,
+        description="iSAM2 relinearizeSkip, counted in updates (GTSAM's default is 10): with "
+        "update_every 5 iSAM2 checks for relinearisation every 5 frames",
+    )
     final_max_iterations: int = Field(20, ge=0)
     final_tolerance: float = Field(1e-5, gt=0, description="m/rad change that ends iteration")
     recovery_prior_sigma: float = Field(10.0, gt=0, description="weak prior used on recovery")
     update_every: int = Field(
-        1,
+        5,
         ge=1,
         description="submit the pending factors to iSAM2 every this many frames (1: every "
         "frame); in between, poses are predicted by odometry and the front-end gates "
