@@ -18,7 +18,7 @@ def crp_log_prior(counts: np.ndarray, alpha: float) -> np.ndarray:
     Existing ``j`` has weight ``n_j``, "new" has ``alpha``; normalised over the gated set, so
     the total count of the map cancels (DESIGN.md §2.2).
     """
-    w = np.append(np.asarray(counts, dtype=float), alpha)
+    w = np.concatenate((np.asarray(counts, dtype=float), (alpha,)))
     return np.log(w) - np.log(w.sum())
 
 
@@ -103,13 +103,14 @@ def temper(
     only grow with ``alpha_t`` (d/da log w_top = log l_top - E_w[log l] >= 0).
     """
     w0 = posterior(log_prior, log_lik)
-    amb = is_ambiguous(w0, entropy_threshold, ratio_threshold)
+    entropy0 = normalised_entropy(w0)  # once: is_ambiguous's test and the record's value
+    amb = len(w0) >= 2 and (entropy0 > entropy_threshold or top_ratio(w0) < ratio_threshold)
     if not (enabled and amb):
-        return Tempered(w0, w0, amb, False, 1.0, normalised_entropy(w0))
+        return Tempered(w0, w0, amb, False, 1.0, entropy0)
     a = alpha_start
     while True:
         w = posterior(log_prior, log_lik, a)
         if not is_ambiguous(w, entropy_threshold, ratio_threshold) or a >= alpha_max:
             break
         a = min(a * alpha_step, alpha_max)
-    return Tempered(w0, w, amb, True, float(a), normalised_entropy(w0))
+    return Tempered(w0, w, amb, True, float(a), entropy0)

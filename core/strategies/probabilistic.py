@@ -43,7 +43,7 @@ class ProbabilisticStrategy:
             log_prior = crp_log_prior(ctx.counts[cand], self.alpha)
         else:
             log_prior = fixed_log_prior(len(cand), self.fixed_null_weight)
-        log_lik = np.append(g.log_geometric + log_sem, ctx.log_new_likelihood)
+        log_lik = np.concatenate((g.log_geometric + log_sem, (ctx.log_new_likelihood,)))
         t = temper(
             log_prior,
             log_lik,
