@@ -66,7 +66,13 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from .config import BackendConfig
-from .factors import FactorError, MaxMixtureFactor, MixtureComponent, semantic_components
+from .factors import (
+    FactorError,
+    MaxMixtureFactor,
+    MixtureComponent,
+    linearize_many,
+    semantic_components,
+)
 from .types import Odometry
 
 _LANDMARK_CHR = ord("l")
@@ -248,6 +254,10 @@ class Backend:
     def num_factors(self) -> int:
         """Active factors (submitted or pending)."""
         return len(self._entries)
+
+    def num_pending(self) -> int:
+        """Factors added or re-built since the last :meth:`update` (not yet in iSAM2)."""
+        return len(self._pending)
 
     def factor_graph(self) -> gtsam.NonlinearFactorGraph:
         """All active factors as one nonlinear graph (semantic factors as their exact
@@ -754,8 +764,8 @@ class Backend:
                         values.insert(key, isam.calculateEstimatePose3(key))
                     else:
                         values.insert(key, theta.atPose3(key))
-        for entry in todo:
-            lin = entry.semantic.state.linearize(values)
+        lins = linearize_many([e.semantic.state for e in todo], values)
+        for entry, lin in zip(todo, lins, strict=True):
             entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
             self._count(lin.keys, +1)
 
@@ -787,7 +797,9 @@ class Backend:
         self._estimate = self._delta = None
         try:
             self._isam_updates += 1
-            result = self._isam.update(graph, new_values, self._pending_remove)
+            result = self._isam.update(
+                graph, new_values, self._pending_remove, self._constrained_keys()
+            )
             indices = list(result.getNewFactorsIndices())
             self._solve_delta()
         except RuntimeError as exc:
@@ -811,6 +823,18 @@ class Backend:
         self.relinearized.append(refreshed)
         return refreshed
 
+    def _constrained_keys(self) -> gtsam.KeyGroupMap | None:
+        """Only the newest pose is constrained to the end of the elimination order when it
+        enters iSAM2 in this update. iSAM2's default constrains *every* variable of the new
+        factors, which for an update carrying several frames (``update_every`` > 1) puts all
+        the landmarks they observe at the root and made each update five to ten times
+        slower on ``sim:office`` (docs/benchmarks.md, "Back-end update schedule")."""
+        if not self._pose_pending:
+            return None
+        groups = gtsam.KeyGroupMap()
+        groups.insert2(X(self._frames[-1]), 1)
+        return groups
+
     def _solve_delta(self) -> None:
         """Back-substitute now (with QR, iSAM2 reports an indeterminate system here, not in
         ``update``) and keep the deltas for the next relinearisation check."""
@@ -825,11 +849,13 @@ class Backend:
         est = self._current_estimate()
         n_semantic = 0
         if self.linearize_in_python:
-            for entry in self._entries.values():
-                if entry.semantic is not None:
-                    lin = entry.semantic.state.linearize(self._working_values(est, entry.keys))
-                    entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
-                    n_semantic += 1
+            semantic = [e for e in self._entries.values() if e.semantic is not None]
+            for entry in semantic:
+                self._working_values(est, entry.keys)
+            lins = linearize_many([e.semantic.state for e in semantic], est)
+            for entry, lin in zip(semantic, lins, strict=True):
+                entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
+            n_semantic = len(semantic)
         self._isam_count = {}
         for entry in self._entries.values():
             self._count(entry.isam_keys, +1)
