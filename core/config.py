@@ -111,6 +111,12 @@ class LoopClosureConfig(_Section):
         description="the accepted correction must pair this many more landmarks than any "
         "distinct one (repeated layouts give ties)",
     )
+    confirmations: int = Field(
+        2,
+        ge=1,
+        description="consecutive searches (within the window) that must find the same "
+        "correction before it is applied",
+    )
     min_inlier_fraction: float = Field(
         0.2,
         ge=0,

@@ -103,6 +103,7 @@ class Estimator:
         self._births_unchecked: list[int] = []  # born since the last revisit search
         self._rng = np.random.default_rng(config.seed)
         self.loop_closures: list[dict[str, float | int]] = []
+        self._lc_candidate: tuple[float, np.ndarray] | None = None  # (path, transform)
 
     # ------------------------------------------------------------------ gate
     def _gate(self, det: DetectionInput, exclude: set[int], only: int | None = None) -> GateResult:
@@ -585,6 +586,7 @@ class Estimator:
         r0 = float(np.sqrt(self.d2_max * 2.0 * m.max_covariance_eig))
         radius = r0 + lc.drift_fraction * since_seen[old]
         pi = m.pi
+        anchor = self._T_prev[:3, 3] if self._T_prev is not None else np.zeros(3)
         corr = find_correction(
             src,
             m.mean[src],
@@ -595,7 +597,7 @@ class Estimator:
             m.cov[dst],
             pi[dst],
             radius,
-            anchor=self._T_prev[:3, 3] if self._T_prev is not None else np.zeros(3),
+            anchor=anchor,
             d2_max=self.d2_max,
             semantic_gate=self.config.frontend.semantic_gate,
             max_yaw=lc.max_yaw,
@@ -609,7 +611,32 @@ class Estimator:
         )
         if corr is None:
             return set(), []
+        if not self._confirmed_correction(corr.transform, now, window, r0, anchor):
+            return set(), []
         return self._close_loop(corr)
+
+    def _confirmed_correction(
+        self, C: np.ndarray, now: float, window: float, r0: float, anchor: np.ndarray
+    ) -> bool:
+        """Temporal consistency (``loop_closure.confirmations`` = 2): a correction closes the
+        loop only when the previous search that found one, within ``window`` m of travel,
+        found the same: both put the robot within twice the gate radius ``r0`` of each other,
+        with headings within 0.1 rad (a correction from five landmarks is that uncertain in
+        yaw). A true revisit is found again as the robot goes on through the place; a chance
+        alignment among clutter is not."""
+        if self.config.loop_closure.confirmations <= 1:
+            return True
+        prev = self._lc_candidate
+        self._lc_candidate = (now, C)
+        if prev is None or now - prev[0] > window:
+            return False
+        C0 = prev[1]
+        moved = np.linalg.norm((C[:3, :3] @ anchor + C[:3, 3]) - (C0[:3, :3] @ anchor + C0[:3, 3]))
+        dyaw = abs(np.arctan2(C[1, 0], C[0, 0]) - np.arctan2(C0[1, 0], C0[0, 0]))
+        same = moved <= 2.0 * r0 and min(dyaw, 2 * np.pi - dyaw) <= 0.1
+        if same:
+            self._lc_candidate = None
+        return bool(same)
 
     def _close_loop(self, corr: Correction) -> tuple[set[int], list[int]]:
         """Apply an accepted correction: the poses after the old landmarks were last seen
