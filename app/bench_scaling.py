@@ -40,7 +40,7 @@ import numpy as np
 from bpda_slam.core.config import Config, Strategy
 from bpda_slam.core.estimator import Estimator
 from bpda_slam.core.geometry import T_planar
-from bpda_slam.core.strategies import FrameContext, Hypotheses
+from bpda_slam.core.strategies import Hypotheses
 from bpda_slam.core.types import Detection, Frame, Odometry, SensorModel
 
 SENSOR = SensorModel(max_range=8.0, horizontal_fov_deg=100.0, vertical_fov_deg=90.0)
@@ -54,16 +54,7 @@ def associate_frame(est: Estimator, frame: Frame, T_world_body: np.ndarray) -> l
     the decisions equal those of ``step``). The map is not changed."""
     dets = est._prepare(frame, T_world_body)
     est._frame_gates = est._gate_frame(dets)
-    ctx = FrameContext(
-        frame=frame.index,
-        gate=est._gate,
-        counts=est.map.n,
-        means=est.map.mean,
-        covs=est.map.cov,
-        gt_to_landmark=est.gt_to_landmark,
-        log_new_likelihood=est.log_new,
-    )
-    return est.strategy.associate(ctx, dets)
+    return est.strategy.associate(est.frame_context(frame.index), dets)
 
 
 def _detection_covariance(p_body: np.ndarray) -> np.ndarray:

@@ -100,7 +100,7 @@ class Estimator:
             "loop_closures": 0,
         }
         self._path: list[float] = []  # odometry path length (m) up to each processed frame
-        self._births_unchecked: list[int] = []  # born since the last revisit search
+        self._born_since_search = False  # a landmark was born since the last revisit search
         self._rng = np.random.default_rng(config.seed)
         self.loop_closures: list[dict[str, float | int]] = []
         self._lc_candidate: tuple[float, np.ndarray] | None = None  # (path, transform)
@@ -176,15 +176,7 @@ class Estimator:
             frame, T_pred, P_pred if self.config.frontend.pose_uncertainty else None
         )
         self._frame_gates = self._gate_frame(dets)
-        ctx = FrameContext(
-            frame=frame.index,
-            gate=self._gate,
-            counts=self.map.n,
-            means=self.map.mean,
-            covs=self.map.cov,
-            gt_to_landmark=self.gt_to_landmark,
-            log_new_likelihood=self.log_new,
-        )
+        ctx = self.frame_context(frame.index)
         if needs_P and not first:
             ctx = dataclasses.replace(ctx, T_world_body=T_pred, pose_covariance=P_pred)
         hyps = self.strategy.associate(ctx, dets)
@@ -231,6 +223,18 @@ class Estimator:
             skipped_detections=frame.skipped_detections,
             backend_recoveries=self.backend.recoveries,
             rejected=tuple(rejected),
+        )
+
+    def frame_context(self, frame: int) -> FrameContext:
+        """What a strategy sees of the map for ``frame`` (after :meth:`_gate_frame`)."""
+        return FrameContext(
+            frame=frame,
+            gate=self._gate,
+            counts=self.map.n,
+            means=self.map.mean,
+            covs=self.map.cov,
+            gt_to_landmark=self.gt_to_landmark,
+            log_new_likelihood=self.log_new,
         )
 
     def _update_due(self, frame: int) -> bool:
@@ -369,7 +373,7 @@ class Estimator:
         if k_dom == len(cand):  # "new" wins
             j = self.map.birth(det.zw, det.Rw, det.s, frame, det.index)
             self.counts["births"] += 1
-            self._births_unchecked.append(j)
+            self._born_since_search = True
             if self._oracle and det.gt_landmark is not None:
                 self.gt_to_landmark[det.gt_landmark] = j
             self.backend.add_landmark(j, det.zw)
@@ -514,6 +518,7 @@ class Estimator:
                 k = int(near[hit])
                 keep, lose = (j, k) if (m.n[j], -j) >= (m.n[k], -k) else (k, j)
                 self._merge_pair(lose, keep)
+                self.counts["merged"] += 1
                 gone.append(lose)
                 changed.add(keep)
                 if lose == j:
@@ -547,7 +552,6 @@ class Estimator:
         for key in moved:
             self.assignment[key] = keep
         self._by_landmark.setdefault(keep, []).extend(moved)
-        self.counts["merged"] += 1
 
     def _path_at(self, frames: np.ndarray) -> np.ndarray:
         """Odometry path length (m) at the given processed frames."""
@@ -562,9 +566,8 @@ class Estimator:
         ``drift_fraction * d`` plus the gate radius. Returns the landmarks that changed and
         the ids merged away."""
         lc = self.config.loop_closure
-        new = self._births_unchecked
-        self._births_unchecked = []
-        if not lc.enabled or self._oracle or not new or len(self.frames) < 2:
+        born, self._born_since_search = self._born_since_search, False
+        if not lc.enabled or self._oracle or not born or len(self.frames) < 2:
             return set(), []
         m = self.map
         active = m.active_ids()
@@ -673,14 +676,8 @@ class Estimator:
         m.set_means(moving, p_new)
         positions = {int(j): p for j, p in zip(moving, p_new, strict=True)}
         for i, j in corr.pairs:
-            m.merge(i, j)
-            self.backend.merge_landmark(i, j)
+            self._merge_pair(i, j)
             positions.pop(i, None)
-            moved = self._by_landmark.pop(i, [])
-            for key in moved:
-                self.assignment[key] = j
-            self._by_landmark.setdefault(j, []).extend(moved)
-        m.flush()
         self.backend.reinitialize(poses, positions)
         self._T_prev = self.backend.pose(self.frames[-1])
         self._P_prev = None  # the pose covariance comes from iSAM2 again

@@ -71,8 +71,8 @@ def _distinct_count(mask: np.ndarray, groups: np.ndarray, starts: np.ndarray) ->
     columns) have at least one True."""
     if mask.shape[1] == 0:
         return np.zeros(mask.shape[0], dtype=np.int64)
-    order_mask = mask[:, groups]
-    return np.maximum.reduceat(order_mask.astype(np.int8), starts, axis=1).sum(axis=1)
+    grouped = mask[:, groups].astype(np.int8)
+    return np.maximum.reduceat(grouped, starts, axis=1).sum(axis=1)
 
 
 def find_correction(
@@ -127,8 +127,7 @@ def find_correction(
     found = np.isfinite(dist)
     if not found.any():
         return None
-    pi_list, pj_list = np.nonzero(found)[0], idx[found]
-    PI, PJ = np.asarray(pi_list), np.asarray(pj_list)
+    PI, PJ = np.nonzero(found)[0], idx[found]
     dist = np.linalg.norm(src_mean[PI] - dst_mean[PJ], axis=1)
     sem = np.einsum("pk,pk->p", src_pi[PI], dst_pi[PJ])
     keep = (dist <= dst_radius[PJ]) & (sem >= semantic_gate)
@@ -182,7 +181,6 @@ def find_correction(
 
     # score every hypothesis: distinct sources and distinct targets within the gate
     order_i = np.argsort(PI, kind="stable")
-    gi = order_i
     si = np.flatnonzero(np.r_[True, np.diff(PI[order_i]) != 0])
     order_j = np.argsort(PJ, kind="stable")
     sj = np.flatnonzero(np.r_[True, np.diff(PJ[order_j]) != 0])
@@ -194,7 +192,8 @@ def find_correction(
         d = np.einsum("hij,pj->hpi", R[lo:hi], a_pairs) + t[lo:hi, None, :] - b_pairs[None]
         d2 = np.einsum("hpi,pij,hpj->hp", d, S_inv, d)
         inl = d2 <= d2_max
-        scores[lo:hi] = np.minimum(_distinct_count(inl, gi, si), _distinct_count(inl, order_j, sj))
+        n_i, n_j = _distinct_count(inl, order_i, si), _distinct_count(inl, order_j, sj)
+        scores[lo:hi] = np.minimum(n_i, n_j)
     best = int(np.argmax(scores))
     if scores[best] < need:
         return None
