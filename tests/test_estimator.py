@@ -215,3 +215,46 @@ def test_update_is_forced_by_a_revisit_or_many_pending_factors() -> None:
     assert updated and est.backend.num_pending() < 10
     out = est.finish()  # the pending rest is submitted and converged
     assert len(out.frames) == 40 and est.backend.num_pending() == 0
+
+
+@pytest.mark.parametrize(
+    ("strategy", "overrides"),
+    [
+        ("bpda-gmm", []),
+        ("bpda-gmm", ["frontend.use_crp=false"]),
+        ("bpda-gmm", ["tempering.ambiguity_entropy=0.2"]),  # tempering on many detections
+        ("pda-fixed", []),
+        ("maxmix-fixed", []),
+    ],
+)
+def test_frame_scoring_equals_scoring_each_detection(strategy: str, overrides: list[str]) -> None:
+    """The vectorised per-frame scorer gives, for every detection of every frame of a run,
+    exactly what scoring that detection alone gives (DESIGN.md §2.2-§2.5)."""
+    ds = open_dataset("sim:aliased?frames=80&seed=2")
+    est = Estimator(build_config(strategy=strategy, overrides=overrides), ds.class_names, ds.sensor)
+    strat = est.strategy
+    frame_scorer = strat.score_frame
+    seen = {"detections": 0, "ambiguous": 0, "tempered": 0, "multi": 0}
+
+    def checked(ctx, dets):
+        fast = frame_scorer(ctx, dets)
+        for a, det in zip(fast, dets, strict=True):
+            b = strat.score(ctx, det, set())
+            seen["detections"] += 1
+            seen["ambiguous"] += a.ambiguous
+            seen["tempered"] += a.tempered
+            seen["multi"] += len(a.cand) >= 2
+            assert (a.ambiguous, a.tempered, a.alpha_t) == (b.ambiguous, b.tempered, b.alpha_t)
+            assert a.entropy == pytest.approx(b.entropy, abs=1e-12)
+            np.testing.assert_array_equal(a.cand, b.cand)
+            for name in ("d2", "log_geo", "log_sem", "log_prior", "log_lik", "posterior"):
+                np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-12)
+            np.testing.assert_allclose(a.weights, b.weights, atol=1e-12)
+        return fast
+
+    strat.score_frame = checked
+    for frame in ds:
+        est.step(frame)
+    assert seen["detections"] > 300 and seen["multi"] > 0
+    if "tempering.ambiguity_entropy=0.2" in overrides:
+        assert seen["ambiguous"] > 0 and seen["tempered"] > 0

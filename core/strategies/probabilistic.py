@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..crp import crp_log_prior, fixed_log_prior, temper
-from .base import DetectionInput, FrameContext, Hypotheses, score_each
+from ..crp import Tempered, crp_log_prior, fixed_log_prior, temper
+from .base import DetectionInput, FrameContext, Hypotheses, resolve_exclusive
 
 
 @dataclass
@@ -44,16 +44,7 @@ class ProbabilisticStrategy:
         else:
             log_prior = fixed_log_prior(len(cand), self.fixed_null_weight)
         log_lik = np.concatenate((g.log_geometric + log_sem, (ctx.log_new_likelihood,)))
-        t = temper(
-            log_prior,
-            log_lik,
-            enabled=self.tempering,
-            entropy_threshold=self.ambiguity_entropy,
-            ratio_threshold=self.ambiguity_ratio,
-            alpha_start=self.tempering_alpha,
-            alpha_max=self.tempering_alpha_max,
-            alpha_step=self.alpha_step,
-        )
+        t = self._temper(log_prior, log_lik)
         return Hypotheses(
             det=det,
             cand=cand,
@@ -71,4 +62,101 @@ class ProbabilisticStrategy:
         )
 
     def associate(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
-        return score_each(self, ctx, dets)
+        return resolve_exclusive(self, ctx, self.score_frame(ctx, dets))
+
+    def score_frame(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
+        """:meth:`score` of every detection of a frame (nothing excluded) in one vectorised
+        pass: the same formulas (DESIGN.md §2.2-§2.5) on a ``(D, C_max + 1)`` table whose row
+        ``i`` holds detection ``i``'s ``C_i`` candidates then "new" in column ``C_i`` (the
+        rest is padding: prior weight 0, likelihood ``-inf``). Per-detection numpy calls on
+        a handful of hypotheses cost more than the arithmetic; this makes one call per
+        frame. Only ambiguous detections, when tempering is on, go through :func:`temper`
+        one by one. Each detection's arrays are views of the table's rows."""
+        D = len(dets)
+        if D == 0:
+            return []
+        gates = [ctx.gate(det, set()) for det in dets]
+        C = np.fromiter((len(g.indices) for g in gates), dtype=np.int64, count=D)
+        n = C + 1  # hypotheses per detection
+        width = int(n.max())
+        rows = np.repeat(np.arange(D), C)
+        cols = np.arange(len(rows)) - np.repeat(np.cumsum(C) - C, C)
+        col = np.arange(width)
+        valid = col[None, :] < n[:, None]
+        empty = np.zeros(0)
+        if len(rows):
+            cand_flat = np.concatenate([g.indices for g in gates])
+            geo_flat = np.concatenate([g.log_geometric for g in gates])
+            sem_flat = np.log(np.maximum(np.concatenate([g.semantic for g in gates]), 1e-300))
+        else:
+            cand_flat = np.zeros(0, dtype=np.int64)
+            geo_flat = sem_flat = empty
+        new_col = np.arange(D), C
+        with np.errstate(divide="ignore"):
+            if self.use_crp:
+                w = np.zeros((D, width))
+                w[rows, cols] = np.asarray(ctx.counts, dtype=float)[cand_flat]
+                w[new_col] = self.alpha
+                log_prior = np.log(w) - np.log(w.sum(axis=1, keepdims=True))
+            else:  # fixed_log_prior: uniform candidates, null weight on "new" (all if alone)
+                nw = self.fixed_null_weight
+                share = np.log((1.0 - nw) / np.maximum(C, 1))
+                log_prior = np.where(valid, share[:, None], -np.inf)
+                log_prior[new_col] = np.where(C > 0, np.log(nw), 0.0)
+        log_lik = np.full((D, width), -np.inf)
+        log_lik[rows, cols] = geo_flat + sem_flat
+        log_lik[new_col] = ctx.log_new_likelihood
+        lw = log_prior + log_lik  # -inf in the padding
+        post = np.exp(lw - lw.max(axis=1, keepdims=True))
+        post /= post.sum(axis=1, keepdims=True)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            plogp = np.where(post > 0, post * np.log(np.where(post > 0, post, 1.0)), 0.0)
+            entropy = np.where(n >= 2, -plogp.sum(axis=1) / np.log(np.maximum(n, 2)), 0.0)
+            top2 = np.sort(post, axis=1)[:, -2:] if width >= 2 else np.ones((D, 2))
+            ratio = np.where(top2[:, 0] > 0, top2[:, 1] / top2[:, 0], np.inf)
+        ambiguous = (n >= 2) & (
+            (entropy > self.ambiguity_entropy) | (ratio < self.ambiguity_ratio)
+        )
+        starts = np.cumsum(C) - C
+        out: list[Hypotheses] = []
+        for i, det in enumerate(dets):
+            c, k = int(C[i]), int(n[i])
+            a = int(starts[i])
+            lp, ll, p = log_prior[i, :k], log_lik[i, :k], post[i, :k]
+            amb = bool(ambiguous[i])
+            weights, tempered, alpha_t = p, False, 1.0
+            if amb and self.tempering:
+                t = self._temper(lp, ll)
+                weights, tempered, alpha_t = t.weights, t.tempered, t.alpha_t
+            g = gates[i]
+            out.append(
+                Hypotheses(
+                    det=det,
+                    cand=g.indices,
+                    d2=g.d2,
+                    log_geo=g.log_geometric,
+                    log_sem=sem_flat[a : a + c],
+                    log_prior=lp,
+                    log_lik=ll,
+                    posterior=p,
+                    weights=weights,
+                    ambiguous=amb,
+                    tempered=tempered,
+                    alpha_t=alpha_t,
+                    entropy=float(entropy[i]),
+                )
+            )
+        return out
+
+    def _temper(self, log_prior: np.ndarray, log_lik: np.ndarray) -> Tempered:
+        """Ambiguity-triggered tempering of one detection with this strategy's settings."""
+        return temper(
+            log_prior,
+            log_lik,
+            enabled=self.tempering,
+            entropy_threshold=self.ambiguity_entropy,
+            ratio_threshold=self.ambiguity_ratio,
+            alpha_start=self.tempering_alpha,
+            alpha_max=self.tempering_alpha_max,
+            alpha_step=self.alpha_step,
+        )
