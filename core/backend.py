@@ -67,11 +67,10 @@ from gtsam.symbol_shorthand import L, X
 
 from .config import BackendConfig
 from .factors import (
+    DetectionFactor,
     FactorError,
     MaxMixtureFactor,
-    MixtureComponent,
-    linearize_many,
-    semantic_components,
+    linearize_detections,
 )
 from .types import Odometry
 
@@ -108,7 +107,12 @@ class SemanticSpec:
     candidates: tuple[tuple[int, float], ...]
     null_weight: float | None
     decouple_pose: bool
-    state: MaxMixtureFactor
+    factor: DetectionFactor
+
+    @property
+    def state(self) -> MaxMixtureFactor:
+        """The factor's :class:`MaxMixtureFactor` (built on first use)."""
+        return self.factor.state
 
 
 @dataclass(slots=True)
@@ -589,17 +593,19 @@ class Backend:
         decouple_pose: bool,
     ) -> SemanticSpec:
         try:
-            if null_weight is None:
-                comps = [MixtureComponent(j, w, R) for j, w in candidates]
-            else:
-                comps = semantic_components(
-                    candidates, R, null_weight, self.null_sigma_scale, self.null_weight_floor
-                )
-            state = MaxMixtureFactor(frame, z, comps, decouple_pose)
+            factor = DetectionFactor(
+                frame,
+                z,
+                R,
+                candidates,
+                None if null_weight is None else max(null_weight, self.null_weight_floor),
+                self.null_sigma_scale,
+                decouple_pose,
+            )
         except FactorError as exc:
             raise BackendError(f"frame {frame} detection {detection_index}: {exc}") from exc
         return SemanticSpec(
-            frame, detection_index, z, R, candidates, null_weight, decouple_pose, state
+            frame, detection_index, z, R, candidates, null_weight, decouple_pose, factor
         )
 
     def _rebuilt(
@@ -626,7 +632,7 @@ class Backend:
         self._removed_since_update.add(j)
 
     def _semantic_entry(self, spec: SemanticSpec) -> _Entry:
-        keys = tuple(spec.state.keys)
+        keys = spec.factor.keys
         if self.linearize_in_python:
             return _Entry(keys, "semantic", semantic=spec)  # linearised when submitted
         return _Entry(keys, "semantic", spec.state.to_gtsam(), keys, spec)
@@ -764,7 +770,7 @@ class Backend:
                         values.insert(key, isam.calculateEstimatePose3(key))
                     else:
                         values.insert(key, theta.atPose3(key))
-        lins = linearize_many([e.semantic.state for e in todo], values)
+        lins = linearize_detections([e.semantic.factor for e in todo], values)
         for entry, lin in zip(todo, lins, strict=True):
             entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
             self._count(lin.keys, +1)
@@ -852,7 +858,7 @@ class Backend:
             semantic = [e for e in self._entries.values() if e.semantic is not None]
             for entry in semantic:
                 self._working_values(est, entry.keys)
-            lins = linearize_many([e.semantic.state for e in semantic], est)
+            lins = linearize_detections([e.semantic.factor for e in semantic], est)
             for entry, lin in zip(semantic, lins, strict=True):
                 entry.factor, entry.isam_keys, entry.winner = lin.factor, lin.keys, lin.winner
             n_semantic = len(semantic)

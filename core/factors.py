@@ -111,6 +111,20 @@ def _cholesky3(
     return l00, l10, l11, l20, l21, math.sqrt(p22)
 
 
+def _whitened(frame: int, rows: list) -> tuple[tuple[float, ...], float]:
+    """``(w00, w10, w11, w20, w21, w22)`` of ``W = C^-1`` (``R = C C^T``, :func:`whitening`)
+    and ``0.5 log det(2 pi R)``, of a covariance given by its rows."""
+    try:
+        l00, l10, l11, l20, l21, l22 = _cholesky3(rows)
+    except FactorError as exc:
+        raise FactorError(f"frame {frame}: {exc}") from exc
+    w00, w11, w22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    w10 = -l10 * w00 / l11
+    w21 = -l21 * w11 / l22
+    w20 = -(l20 * w00 + l21 * w10) / l22
+    return (w00, w10, w11, w20, w21, w22), 1.5 * _LOG_2PI + math.log(l00 * l11 * l22)
+
+
 def whitening(covariance: np.ndarray) -> np.ndarray:
     """``W`` with ``W^T W = covariance^-1`` (3x3): the inverse of the lower Cholesky factor
     ``C`` (``R = C C^T`` gives ``R^-1 = C^-T C^-1``), exactly lower triangular."""
@@ -236,16 +250,7 @@ class MaxMixtureFactor:
             entry = factored.get(id(R))
             if entry is None:
                 Rm, rows = _checked_rows(k, j, R)
-                try:
-                    l00, l10, l11, l20, l21, l22 = _cholesky3(rows)
-                except FactorError as exc:
-                    raise FactorError(f"frame {frame}: {exc}") from exc
-                w00, w11, w22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
-                w10 = -l10 * w00 / l11
-                w21 = -l21 * w11 / l22
-                w20 = -(l20 * w00 + l21 * w10) / l22
-                half_logdet = 1.5 * _LOG_2PI + math.log(l00 * l11 * l22)
-                entry = (Rm, (w00, w10, w11, w20, w21, w22), half_logdet, R)
+                entry = (Rm, *_whitened(frame, rows), R)
                 factored[id(R)] = entry
             Rm, wl, half_logdet, _ = entry
             w = float(w)
@@ -414,6 +419,105 @@ class MaxMixtureFactor:
         return LinearizedMixture(gtsam.LinearContainerFactor(jf, values), keys, k)
 
 
+class DetectionFactor:
+    """The max-mixture factor of one detection as the back-end keeps it (DESIGN.md §3):
+    the factor of :func:`semantic_components` (``candidates`` with the detection covariance
+    ``R``, then the null component on the dominant landmark with weight ``null_weight`` and
+    covariance ``R * null_sigma_scale**2``; no null component when ``null_weight`` is
+    ``None``), validated and with ``R`` factorised once when it is made.
+
+    The :class:`MaxMixtureFactor` itself (``state``) is built only when asked for (the
+    ``CustomFactor`` path, queries of the winner); :func:`linearize_detections` linearises
+    many of these directly. ``null_weight`` is the weight the null component gets (the
+    caller applies any floor).
+    """
+
+    __slots__ = (
+        "R",
+        "_ckeys",
+        "_cscales",
+        "_cweights",
+        "_half_logdet",
+        "_state",
+        "_whitening",
+        "_z_tuple",
+        "candidates",
+        "decouple_pose",
+        "frame",
+        "keys",
+        "null_sigma_scale",
+        "null_weight",
+        "xkey",
+        "z",
+    )
+
+    def __init__(
+        self,
+        frame: int,
+        z: np.ndarray,
+        R: np.ndarray,
+        candidates: Sequence[tuple[int, float]],
+        null_weight: float | None,
+        null_sigma_scale: float,
+        decouple_pose: bool = False,
+    ) -> None:
+        z = np.asarray(z, dtype=float)
+        z_tuple = tuple(z.tolist()) if z.shape == (3,) else ()
+        if not z_tuple or not all(map(math.isfinite, z_tuple)):
+            raise FactorError(f"frame {frame}: measurement z must be a finite (3,) vector")
+        if not candidates:
+            raise FactorError(f"frame {frame}: a max-mixture factor needs at least one component")
+        cands = tuple((int(j), float(w)) for j, w in candidates)
+        j0 = cands[0][0]
+        Rm, rows = _checked_rows(0, j0, R)
+        self._whitening, self._half_logdet = _whitened(frame, rows)
+        weights = [w for _, w in cands]
+        scales = [1.0] * len(cands)
+        ckeys = [L(j) for j, _ in cands]
+        if null_weight is not None:
+            null_weight = float(null_weight)
+            weights.append(null_weight)
+            scales.append(float(null_sigma_scale))
+            ckeys.append(ckeys[0])
+            if not (math.isfinite(scales[-1]) and scales[-1] > 0.0):
+                raise FactorError(f"frame {frame}: null_sigma_scale must be > 0")
+        for k, w in enumerate(weights):
+            if not (math.isfinite(w) and w > 0.0):
+                j = cands[k][0] if k < len(cands) else j0
+                raise FactorError(f"component {k} (landmark {j}): weight must be > 0, got {w}")
+        self.frame = int(frame)
+        self.z, self._z_tuple = z, z_tuple
+        self.R = Rm
+        self.candidates = cands
+        self.null_weight = null_weight
+        self.null_sigma_scale = float(null_sigma_scale)
+        self.decouple_pose = bool(decouple_pose)
+        self.xkey = X(self.frame)
+        self.keys = (self.xkey, *dict.fromkeys(ckeys))  # distinct, in order of appearance
+        self._cweights, self._cscales, self._ckeys = tuple(weights), tuple(scales), tuple(ckeys)
+        self._state: MaxMixtureFactor | None = None
+
+    def components(self) -> list[MixtureComponent]:
+        """The factor's components, as :func:`semantic_components` lists them."""
+        comps = [MixtureComponent(j, w, self.R) for j, w in self.candidates]
+        if self.null_weight is not None:
+            comps.append(
+                MixtureComponent(
+                    self.candidates[0][0], self.null_weight, self.R * self.null_sigma_scale**2
+                )
+            )
+        return comps
+
+    @property
+    def state(self) -> MaxMixtureFactor:
+        """The :class:`MaxMixtureFactor` of these components (built on first use)."""
+        if self._state is None:
+            self._state = MaxMixtureFactor(
+                self.frame, self.z, self.components(), self.decouple_pose
+            )
+        return self._state
+
+
 class LinearizedMixture(NamedTuple):
     """A max-mixture factor linearised at one point (:meth:`MaxMixtureFactor.linearize`)."""
 
@@ -435,11 +539,77 @@ def linearize_many(
     n = len(states)
     if n < _BATCH_MIN:
         return [st.linearize(values) for st in states]
-    sizes = [len(st._scalars) for st in states]
     tab = np.array([row for st in states for row in st._scalars])  # (C, 8): s, W, c
+    return _linearize_table(
+        [len(st._scalars) for st in states],
+        tab[:, 1:7],
+        tab[:, 7],
+        np.array([x for st in states for x in st._extra]),
+        [st._lkeys[int(row[0])] for st in states for row in st._scalars],
+        [st._xkey for st in states],
+        np.array([st._z_tuple for st in states]),
+        [st._decouple for st in states],
+        values,
+    )
+
+
+def linearize_detections(
+    factors: Sequence[DetectionFactor], values: gtsam.Values
+) -> list[LinearizedMixture]:
+    """:func:`linearize_many` of the states of ``factors`` without building them: the
+    components' whitening and constants come from each detection's factorised covariance,
+    vectorised over all components (the null component's ``R * s**2`` has ``W / s`` and
+    ``0.5 log det`` larger by ``3 log s``). Equal to the per-state path to rounding."""
+    n = len(factors)
+    if n < _BATCH_MIN:
+        return [f.state.linearize(values) for f in factors]
+    sizes = [len(f._cweights) for f in factors]
     fidx = np.repeat(np.arange(n), sizes)
-    ckeys = [st._lkeys[int(row[0])] for st in states for row in st._scalars]
-    xkeys = [st._xkey for st in states]
+    scale = np.fromiter(
+        (x for f in factors for x in f._cscales), dtype=float, count=int(sum(sizes))
+    )
+    weights = np.fromiter(
+        (x for f in factors for x in f._cweights), dtype=float, count=len(scale)
+    )
+    W = np.array([f._whitening for f in factors])[fidx] / scale[:, None]
+    c = (
+        np.array([f._half_logdet for f in factors])[fidx]
+        + 3.0 * np.log(scale)
+        - np.log(weights)
+    )
+    starts = np.cumsum([0, *sizes[:-1]])
+    extra = np.sqrt(2.0 * (c - np.minimum.reduceat(c, starts)[fidx]))
+    return _linearize_table(
+        sizes,
+        W,
+        c,
+        extra,
+        [k for f in factors for k in f._ckeys],
+        [f.xkey for f in factors],
+        np.array([f._z_tuple for f in factors]),
+        [f.decouple_pose for f in factors],
+        values,
+    )
+
+
+def _linearize_table(
+    sizes: list[int],
+    Wc: np.ndarray,
+    cc: np.ndarray,
+    extra: np.ndarray,
+    ckeys: list[int],
+    xkeys: list[int],
+    z_rows: np.ndarray,
+    decouple: list[bool],
+    values: gtsam.Values,
+) -> list[LinearizedMixture]:
+    """The vectorised linearisation of ``len(sizes)`` factors with ``sizes[i]`` components
+    each: per component ``Wc`` (C, 6) the lower-triangular whitening entries
+    ``(w00, w10, w11, w20, w21, w22)``, ``cc`` (C,) the constant ``c_k``, ``extra`` (C,)
+    ``sqrt(2 (c_k - c_min))`` and ``ckeys`` its landmark key; per factor ``xkeys`` the pose
+    key, ``z_rows`` (n, 3) the measurement and ``decouple`` the pose flag."""
+    n = len(sizes)
+    fidx = np.repeat(np.arange(n), sizes)
     # one matrix per distinct pose, one point per distinct landmark
     pose_row: dict[int, int] = {}
     mats = []
@@ -460,23 +630,22 @@ def linearize_many(
     qx = Mc[:, 0, 0] * dx + Mc[:, 1, 0] * dy + Mc[:, 2, 0] * dz
     qy = Mc[:, 0, 1] * dx + Mc[:, 1, 1] * dy + Mc[:, 2, 1] * dz
     qz = Mc[:, 0, 2] * dx + Mc[:, 1, 2] * dy + Mc[:, 2, 2] * dz
-    z = np.array([st._z_tuple for st in states])[fidx]
+    z = z_rows[fidx]
     e0, e1, e2 = qx - z[:, 0], qy - z[:, 1], qz - z[:, 2]
-    w00, w10, w11, w20, w21, w22 = (tab[:, i] for i in range(1, 7))
+    w00, w10, w11, w20, w21, w22 = (Wc[:, i] for i in range(6))
     a = w00 * e0
     b = w10 * e0 + w11 * e1
     d = w20 * e0 + w21 * e1 + w22 * e2
-    cost = 0.5 * (a * a + b * b + d * d) + tab[:, 7]
+    cost = 0.5 * (a * a + b * b + d * d) + cc
     # the winner of each factor: its first component of smallest cost
     starts = np.cumsum([0, *sizes[:-1]])
     is_min = cost == np.minimum.reduceat(cost, starts)[fidx]
     cand = np.flatnonzero(is_min)
     win = cand[np.unique(fidx[cand], return_index=True)[1]]  # (n,) component rows
-    extra = [x for st in states for x in st._extra]
     k_local = (win - starts).tolist()
     # whitened Jacobians of the winners (as MaxMixtureFactor._jacobians)
-    W = tab[win]
-    v00, v10, v11, v20, v21, v22 = (W[:, i] for i in range(1, 7))
+    W = Wc[win]
+    v00, v10, v11, v20, v21, v22 = (W[:, i] for i in range(6))
     ux, uy, uz = qx[win], qy[win], qz[win]
     zero = np.zeros(n)
     J_pose = np.stack(
@@ -505,16 +674,16 @@ def linearize_many(
     J_point[:, 2] = (
         v20[:, None] * R[:, :, 0] + v21[:, None] * R[:, :, 1] + v22[:, None] * R[:, :, 2]
     )
-    rhs = np.stack([-a[win], -b[win], -d[win], -np.array(extra)[win]], axis=1)
+    rhs = np.stack([-a[win], -b[win], -d[win], -extra[win]], axis=1)
     out: list[LinearizedMixture] = []
-    for i, st in enumerate(states):
+    for i, xkey in enumerate(xkeys):
         lkey = ckeys[win[i]]
-        if st._decouple:
+        if decouple[i]:
             keys: tuple[int, ...] = (lkey,)
             jf = gtsam.JacobianFactor(lkey, J_point[i], rhs[i], _UNIT4)
         else:
-            keys = (st._xkey, lkey)
-            jf = gtsam.JacobianFactor(st._xkey, J_pose[i], lkey, J_point[i], rhs[i], _UNIT4)
+            keys = (xkey, lkey)
+            jf = gtsam.JacobianFactor(xkey, J_pose[i], lkey, J_point[i], rhs[i], _UNIT4)
         out.append(LinearizedMixture(gtsam.LinearContainerFactor(jf, values), keys, k_local[i]))
     return out
 

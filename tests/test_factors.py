@@ -12,10 +12,12 @@ from hypothesis import strategies as st
 from scipy.stats import multivariate_normal
 
 from bpda_slam.core.factors import (
+    DetectionFactor,
     FactorError,
     MaxMixtureFactor,
     MixtureComponent,
     component_constant,
+    linearize_detections,
     max_mixture_factor,
     mixture_costs,
     semantic_components,
@@ -303,3 +305,76 @@ def test_python_linearization_equals_the_custom_factor(winner: int, decouple: bo
     for k in set(state.keys) - set(lin.keys):
         assert np.all(blocks[k] == 0.0)
     assert lin.factor.error(values) == pytest.approx(factor.error(values), rel=1e-12)
+
+
+def _random_detections(seed: int, n: int) -> tuple[list[DetectionFactor], gtsam.Values]:
+    """``n`` detection factors over 4 poses and 6 landmarks: 1-3 candidates each, with and
+    without a null component, coupled and decoupled, residuals small or large (so every
+    kind of winner occurs), and values holding every variable."""
+    rng = np.random.default_rng(seed)
+    poses = {t: _pose(rng) for t in range(4)}
+    points = {j: rng.normal(0.0, 3.0, 3) for j in range(6)}
+    values = gtsam.Values()
+    for t, p in poses.items():
+        values.insert(X(t), p)
+    for j, p in points.items():
+        values.insert(L(j), p)
+    out = []
+    for i in range(n):
+        t = int(rng.integers(4))
+        ids = rng.choice(6, size=int(rng.integers(1, 4)), replace=False)
+        w = rng.dirichlet(np.ones(len(ids) + 1))
+        z = poses[t].transformTo(points[int(ids[0])]) + rng.normal(0.0, 0.05 if i % 3 else 3.0, 3)
+        null = None if i % 4 == 0 else float(w[-1])
+        out.append(
+            DetectionFactor(
+                t,
+                z,
+                _random_spd(rng, 0.2),
+                [(int(j), float(x)) for j, x in zip(ids, w, strict=False)],
+                null,
+                30.0,
+                decouple_pose=bool(i % 5 == 0),
+            )
+        )
+    return out, values
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_detection_factor_is_the_factor_of_its_semantic_components(seed: int) -> None:
+    """``DetectionFactor`` describes the factor of ``semantic_components`` (same keys,
+    components, costs) and its vectorised linearisation equals the per-factor one."""
+    factors, values = _random_detections(seed, 40)
+    for f in factors[:8]:
+        comps = (
+            semantic_components(f.candidates, f.R, f.null_weight, 30.0, 1e-12)
+            if f.null_weight is not None
+            else [MixtureComponent(j, w, f.R) for j, w in f.candidates]
+        )
+        ref = MaxMixtureFactor(f.frame, f.z, comps, f.decouple_pose)
+        assert list(f.keys) == ref.keys
+        np.testing.assert_array_equal(f.state.costs(values), ref.costs(values))
+    fast = linearize_detections(factors, values)
+    slow = [f.state.linearize(values) for f in factors]
+    winners = {lin.winner for lin in slow}
+    assert len(winners) >= 2  # the draw exercises more than one kind of winner
+    for a, b in zip(fast, slow, strict=True):
+        assert a.winner == b.winner and a.keys == b.keys
+        A_a, b_a = a.factor.linearize(values).jacobian()
+        A_b, b_b = b.factor.linearize(values).jacobian()
+        np.testing.assert_allclose(A_a, A_b, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(b_a, b_b, rtol=1e-10, atol=1e-10)
+
+
+def test_detection_factor_rejects_malformed_input() -> None:
+    R = np.eye(3) * 0.01
+    with pytest.raises(FactorError, match="weight must be > 0"):
+        DetectionFactor(1, np.zeros(3), R, [(1, 0.5)], 0.0, 30.0)
+    with pytest.raises(FactorError, match="weight must be > 0"):
+        DetectionFactor(1, np.zeros(3), R, [(1, float("nan"))], 0.1, 30.0)
+    with pytest.raises(FactorError, match="positive definite"):
+        DetectionFactor(1, np.zeros(3), -R, [(1, 0.5)], 0.1, 30.0)
+    with pytest.raises(FactorError, match="finite"):
+        DetectionFactor(1, np.array([0.0, np.inf, 0.0]), R, [(1, 0.5)], 0.1, 30.0)
+    with pytest.raises(FactorError, match="at least one component"):
+        DetectionFactor(1, np.zeros(3), R, [], 0.1, 30.0)
