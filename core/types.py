@@ -12,7 +12,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -207,13 +207,16 @@ class Dataset(Protocol):
     def __iter__(self) -> Iterator[Frame]: ...
 
 
-@dataclass(frozen=True)
-class Candidate:
+class Candidate(NamedTuple):
     """One hypothesis of an association (DESIGN.md §2.8).
 
     Likelihoods are stored as natural logs (densities underflow); ``prior``, ``posterior`` and
     ``tempered_posterior`` are normalised probabilities over the candidates plus "new".
     ``landmark`` is ``None`` for the "new landmark" hypothesis.
+
+    Records and their candidates are immutable named tuples rather than frozen dataclasses:
+    the estimator makes one record and a few candidates per detection, and a frozen
+    dataclass's ``__init__`` costs five times as much (docs/benchmarks.md).
     """
 
     landmark: int | None
@@ -225,8 +228,7 @@ class Candidate:
     tempered_posterior: float
 
 
-@dataclass(frozen=True)
-class AssociationRecord:
+class AssociationRecord(NamedTuple):
     """The full account of one decision (DESIGN.md §2.8).
 
     ``candidates`` lists the gated existing landmarks and, last, the "new" hypothesis.
