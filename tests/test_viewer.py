@@ -43,6 +43,8 @@ from bpda_slam.viewer.model import (
     LogRun,
     RunIndex,
     ViewerError,
+    pack_deltas,
+    unpack_deltas,
 )
 from bpda_slam.viewer.rerun import Toggles, config_key
 from bpda_slam.viewer.scene import decision_kind, ellipsoids, legend_html, wxyz_from_matrix, wxyz_of
@@ -172,6 +174,59 @@ def test_delta_encoder_keeps_moves_beyond_tolerance() -> None:
     assert d1.moved_frames.tolist() == [1]
     d2 = enc.encode(step(2, {0: 0.02, 1: 1.0, 2: 2.0}))  # 0.02 from the kept 0.0
     assert d2.moved_frames.tolist() == [0, 2]
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Deep equality of step deltas and their parts (arrays with NaN equal to NaN)."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        return a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (np.isnan(a) and np.isnan(b))
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if hasattr(a, "__dataclass_fields__"):
+        return type(a) is type(b) and all(
+            _same(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__
+        )
+    return type(a) is type(b) and a == b
+
+
+def test_packed_deltas_unpack_to_the_same_steps(run: dict[str, Any]) -> None:
+    """What a re-run worker sends (flat arrays, pickled) gives back every step delta
+    exactly: poses, moved positions, landmark states, removals, records and candidates."""
+    import pickle
+
+    steps: list[Any] = []
+
+    class Keep:
+        def on_start(self, dataset: Any, config: dict) -> None: ...
+        def on_step(self, r: Any) -> None:
+            steps.append(r)
+
+        def on_finish(self, summary: Any) -> None: ...
+
+    ds = run["dataset"]
+    deltas = []
+    for tempering in (True, False):  # ambiguous records tempered, and not
+        steps.clear()
+        cfg = Config.model_validate({"tempering": {"enabled": tempering}})
+        run_pipeline(ds, Estimator(cfg, ds.class_names, ds.sensor), [Keep()])
+        enc = DeltaEncoder()
+        deltas += [enc.encode(r) for r in steps]
+    flags = {(r.ambiguous, r.tempered) for d in deltas for r in d.associations}
+    assert {(True, True), (True, False), (False, False)} <= flags
+    assert any(d.landmarks_removed for d in deltas) or any(
+        r.landmark is None for d in deltas for r in d.associations
+    )
+    assert any(len(r.candidates) > 2 for d in deltas for r in d.associations)
+    back: list[Any] = []
+    for batch in (deltas[:1], deltas[1:7], deltas[7:]):
+        back += unpack_deltas(pickle.loads(pickle.dumps(pack_deltas(batch))))
+    assert len(back) == len(deltas)
+    for a, b in zip(back, deltas, strict=True):
+        assert _same(a, b), a.frame
+    assert unpack_deltas(pack_deltas([])) == []
 
 
 def _record(

@@ -39,6 +39,7 @@ import numpy as np
 
 from bpda_slam.core.types import (
     AssociationRecord,
+    Candidate,
     Dataset,
     Decision,
     Detection,
@@ -185,6 +186,178 @@ class DeltaEncoder:
             frontend_ms=float(result.timings.frontend_ms),
             backend_ms=float(result.timings.backend_ms),
         )
+
+
+_DECISIONS = tuple(Decision)
+_STATUSES = tuple(LandmarkStatus)
+
+
+def _ids(values: Sequence[int | None]) -> tuple[np.ndarray, np.ndarray]:
+    """Optional ids as ``(int64 array with 0 for None, bool array: is None)``."""
+    none = np.fromiter((v is None for v in values), dtype=bool, count=len(values))
+    ids = np.fromiter((0 if v is None else v for v in values), dtype=np.int64, count=len(values))
+    return ids, none
+
+
+def pack_deltas(deltas: Sequence[StepDelta]) -> dict[str, np.ndarray]:
+    """A batch of :class:`StepDelta` as a few flat arrays (what a re-run worker sends).
+
+    Pickling the per-step objects (a record, candidates and landmark states with small
+    arrays each) cost the worker ~0.6 s of a 1,200-frame re-run, taken from the estimator by
+    the queue's feeder thread; a dict of flat arrays pickles at memory speed. Per step the
+    counts of moved positions, landmark changes, removals and records; per record its
+    number of candidates. :func:`unpack_deltas` inverts it exactly."""
+    recs = [r for d in deltas for r in d.associations]
+    cands = [c for r in recs for c in r.candidates]
+    states = [st for d in deltas for st in d.landmarks_changed]
+    K = len(states[0].class_counts) if states else 0
+    rec_lm, rec_lm_none = _ids([r.landmark for r in recs])
+    rec_gt, rec_gt_none = _ids([r.gt_landmark for r in recs])
+    cand_lm, cand_lm_none = _ids([c.landmark for c in cands])
+    cand_values = np.array([c[1:] for c in cands], dtype=float).reshape(-1, 6)
+    decision_code = {d: i for i, d in enumerate(_DECISIONS)}
+    status_code = {s: i for i, s in enumerate(_STATUSES)}
+    return {
+        "frame": np.array([d.frame for d in deltas], dtype=np.int64),
+        "stamp": np.array([d.stamp for d in deltas], dtype=float),
+        "T": np.array([d.T_world_body for d in deltas], dtype=float).reshape(-1, 4, 4),
+        "ms": np.array([(d.frontend_ms, d.backend_ms) for d in deltas], dtype=float),
+        "n_moved": np.array([len(d.moved_frames) for d in deltas], dtype=np.int64),
+        "moved_frames": np.concatenate(
+            [np.asarray(d.moved_frames, dtype=np.int64) for d in deltas] or [np.zeros(0)]
+        ).astype(np.int64),
+        "moved_positions": np.concatenate(
+            [np.asarray(d.moved_positions, dtype=float).reshape(-1, 3) for d in deltas]
+            or [np.zeros((0, 3))]
+        ),
+        "n_removed": np.array([len(d.landmarks_removed) for d in deltas], dtype=np.int64),
+        "removed": np.array([j for d in deltas for j in d.landmarks_removed], dtype=np.int64),
+        "n_states": np.array([len(d.landmarks_changed) for d in deltas], dtype=np.int64),
+        "state_int": np.array(
+            [
+                (st.id, status_code[st.status], st.created_frame, st.last_seen_frame)
+                for st in states
+            ],
+            dtype=np.int64,
+        ).reshape(-1, 4),
+        "state_mean": np.array([st.mean for st in states], dtype=float).reshape(-1, 3),
+        "state_cov": np.array([st.covariance for st in states], dtype=float).reshape(-1, 3, 3),
+        "state_counts": np.array([st.class_counts for st in states], dtype=float).reshape(
+            len(states), K
+        ),
+        "state_n": np.array([st.count for st in states], dtype=float),
+        "n_records": np.array([len(d.associations) for d in deltas], dtype=np.int64),
+        "rec_int": np.array(
+            [(r.frame, r.index, decision_code[r.decision], len(r.candidates)) for r in recs],
+            dtype=np.int64,
+        ).reshape(-1, 4),
+        "rec_landmark": rec_lm,
+        "rec_landmark_none": rec_lm_none,
+        "rec_gt": rec_gt,
+        "rec_gt_none": rec_gt_none,
+        "rec_flags": np.array(
+            [(r.ambiguous, r.tempered, r.has_gt) for r in recs], dtype=bool
+        ).reshape(-1, 3),
+        "rec_float": np.array([(r.entropy, r.alpha_t) for r in recs], dtype=float).reshape(-1, 2),
+        "rec_position": np.array([r.position_world for r in recs], dtype=float).reshape(-1, 3),
+        "cand_landmark": cand_lm,
+        "cand_landmark_none": cand_lm_none,
+        "cand_values": cand_values,
+    }
+
+
+def unpack_deltas(packed: Mapping[str, np.ndarray]) -> list[StepDelta]:
+    """The :class:`StepDelta` batch of :func:`pack_deltas`."""
+    states = [
+        LandmarkState(
+            id=int(i),
+            mean=mean,
+            covariance=cov,
+            class_counts=counts,
+            count=float(n),
+            status=_STATUSES[int(code)],
+            created_frame=int(created),
+            last_seen_frame=int(seen),
+        )
+        for (i, code, created, seen), mean, cov, counts, n in zip(
+            packed["state_int"].tolist(),
+            packed["state_mean"],
+            packed["state_cov"],
+            packed["state_counts"],
+            packed["state_n"].tolist(),
+            strict=True,
+        )
+    ]
+    cand_lm = [
+        None if none else j
+        for j, none in zip(
+            packed["cand_landmark"].tolist(), packed["cand_landmark_none"].tolist(), strict=True
+        )
+    ]
+    cands = [
+        Candidate(lm, *vals)
+        for lm, vals in zip(cand_lm, packed["cand_values"].tolist(), strict=True)
+    ]
+    recs = []
+    c0 = 0
+    for (frame, index, code, n_cand), lm, lm_none, gt, gt_none, flags, fl, pos in zip(
+        packed["rec_int"].tolist(),
+        packed["rec_landmark"].tolist(),
+        packed["rec_landmark_none"].tolist(),
+        packed["rec_gt"].tolist(),
+        packed["rec_gt_none"].tolist(),
+        packed["rec_flags"].tolist(),
+        packed["rec_float"].tolist(),
+        packed["rec_position"],
+        strict=True,
+    ):
+        recs.append(
+            AssociationRecord(
+                frame=frame,
+                index=index,
+                decision=_DECISIONS[code],
+                landmark=None if lm_none else lm,
+                candidates=tuple(cands[c0 : c0 + n_cand]),
+                entropy=fl[0],
+                ambiguous=flags[0],
+                tempered=flags[1],
+                alpha_t=fl[1],
+                position_world=pos,
+                gt_landmark=None if gt_none else gt,
+                has_gt=flags[2],
+            )
+        )
+        c0 += n_cand
+    out = []
+    m0 = s0 = r0 = a0 = 0
+    for i, (frame, stamp, n_m, n_s, n_r, n_a) in enumerate(
+        zip(
+            packed["frame"].tolist(),
+            packed["stamp"].tolist(),
+            packed["n_moved"].tolist(),
+            packed["n_states"].tolist(),
+            packed["n_removed"].tolist(),
+            packed["n_records"].tolist(),
+            strict=True,
+        )
+    ):
+        fe_ms, be_ms = packed["ms"][i].tolist()
+        out.append(
+            StepDelta(
+                frame=frame,
+                stamp=stamp,
+                T_world_body=packed["T"][i],
+                moved_frames=packed["moved_frames"][m0 : m0 + n_m],
+                moved_positions=packed["moved_positions"][m0 : m0 + n_m],
+                landmarks_changed=tuple(states[s0 : s0 + n_s]),
+                landmarks_removed=tuple(packed["removed"][r0 : r0 + n_r].tolist()),
+                associations=tuple(recs[a0 : a0 + n_a]),
+                frontend_ms=fe_ms,
+                backend_ms=be_ms,
+            )
+        )
+        m0, s0, r0, a0 = m0 + n_m, s0 + n_s, r0 + n_r, a0 + n_a
+    return out
 
 
 # ----------------------------------------------------------------------------- inputs

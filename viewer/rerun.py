@@ -7,7 +7,8 @@ configuration; :class:`RerunService` gives the :class:`Variant` for it:
 - otherwise a job goes to a worker process (``multiprocessing``, *spawn* context) that reads
   the inputs itself (``read_scenario`` of the log, or ``open_dataset`` of a spec such as
   ``sim:office``), runs ``bpda_slam.core`` (``Estimator`` + ``run_pipeline``) and streams the
-  steps back as compact :class:`~bpda_slam.viewer.model.StepDelta` batches into a
+  steps back as compact :class:`~bpda_slam.viewer.model.StepDelta` batches (packed into flat
+  arrays by :func:`~bpda_slam.viewer.model.pack_deltas`) into a
   :class:`~bpda_slam.viewer.model.LiveRun`, then the metrics (DESIGN.md §5);
 - viewers :meth:`~RerunService.acquire` the variant they show and
   :meth:`~RerunService.release` it when they switch: a job nobody is waiting for any more is
@@ -35,7 +36,16 @@ from typing import Any
 from bpda_slam.core.config import Config, Strategy, apply_overrides, load_config
 from bpda_slam.core.types import BackendMode
 
-from .model import DeltaEncoder, LiveRun, RunInputs, RunModel, StepDelta, ViewerError
+from .model import (
+    DeltaEncoder,
+    LiveRun,
+    RunInputs,
+    RunModel,
+    StepDelta,
+    ViewerError,
+    pack_deltas,
+    unpack_deltas,
+)
 
 BATCH_SECONDS = 0.1
 """A worker sends its steps at least this often (and at most this late)."""
@@ -180,7 +190,7 @@ class _StreamSink:
 
     def flush(self) -> None:
         if self.batch:
-            self.results.put(("steps", self.job_id, self.batch))
+            self.results.put(("steps", self.job_id, pack_deltas(self.batch)))
             self.batch = []
 
     def on_finish(self, summary: Any) -> None:
@@ -455,7 +465,7 @@ class RerunService:
                     total, names, config = payload
                     model.start(config, total, names)
                 elif kind == "steps" and isinstance(model, LiveRun):
-                    for d in payload:
+                    for d in unpack_deltas(payload):
                         model.add_delta(d)
                 elif kind == "done":
                     if isinstance(model, LiveRun):
