@@ -217,6 +217,31 @@ def test_update_is_forced_by_a_revisit_or_many_pending_factors() -> None:
     assert len(out.frames) == 40 and est.backend.num_pending() == 0
 
 
+def _reference_hypotheses(strat, ctx, det, exclude):
+    """One detection's hypotheses from the per-detection functions of ``core.crp``
+    (DESIGN.md §2.2-§2.5), as the strategy scored them before it was vectorised."""
+    from bpda_slam.core.crp import crp_log_prior, fixed_log_prior, temper
+
+    g = ctx.gate(det, exclude)
+    log_sem = np.log(np.maximum(g.semantic, 1e-300))
+    if strat.use_crp:
+        log_prior = crp_log_prior(ctx.counts[g.indices], strat.alpha)
+    else:
+        log_prior = fixed_log_prior(len(g.indices), strat.fixed_null_weight)
+    log_lik = np.concatenate((g.log_geometric + log_sem, (ctx.log_new_likelihood,)))
+    t = temper(
+        log_prior,
+        log_lik,
+        enabled=strat.tempering,
+        entropy_threshold=strat.ambiguity_entropy,
+        ratio_threshold=strat.ambiguity_ratio,
+        alpha_start=strat.tempering_alpha,
+        alpha_max=strat.tempering_alpha_max,
+        alpha_step=strat.alpha_step,
+    )
+    return g, log_sem, log_prior, log_lik, t
+
+
 @pytest.mark.parametrize(
     ("strategy", "overrides"),
     [
@@ -227,34 +252,51 @@ def test_update_is_forced_by_a_revisit_or_many_pending_factors() -> None:
         ("maxmix-fixed", []),
     ],
 )
-def test_frame_scoring_equals_scoring_each_detection(strategy: str, overrides: list[str]) -> None:
-    """The vectorised per-frame scorer gives, for every detection of every frame of a run,
-    exactly what scoring that detection alone gives (DESIGN.md §2.2-§2.5)."""
+def test_frame_scoring_equals_the_per_detection_reference(
+    strategy: str, overrides: list[str]
+) -> None:
+    """The vectorised scorer gives, for every detection of every frame of a run (and for a
+    detection scored again without its dominant landmark), what the per-detection CRP and
+    tempering functions give (DESIGN.md §2.2-§2.5)."""
     ds = open_dataset("sim:aliased?frames=80&seed=2")
     est = Estimator(build_config(strategy=strategy, overrides=overrides), ds.class_names, ds.sensor)
     strat = est.strategy
     frame_scorer = strat.score_frame
-    seen = {"detections": 0, "ambiguous": 0, "tempered": 0, "multi": 0}
+    seen = {"detections": 0, "ambiguous": 0, "tempered": 0, "multi": 0, "excluded": 0}
 
-    def checked(ctx, dets):
-        fast = frame_scorer(ctx, dets)
-        for a, det in zip(fast, dets, strict=True):
-            b = strat.score(ctx, det, set())
-            seen["detections"] += 1
-            seen["ambiguous"] += a.ambiguous
-            seen["tempered"] += a.tempered
-            seen["multi"] += len(a.cand) >= 2
-            assert (a.ambiguous, a.tempered, a.alpha_t) == (b.ambiguous, b.tempered, b.alpha_t)
-            assert a.entropy == pytest.approx(b.entropy, abs=1e-12)
-            np.testing.assert_array_equal(a.cand, b.cand)
-            for name in ("d2", "log_geo", "log_sem", "log_prior", "log_lik", "posterior"):
-                np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-12)
-            np.testing.assert_allclose(a.weights, b.weights, atol=1e-12)
+    def check(ctx, det, a, exclude) -> None:
+        g, log_sem, log_prior, log_lik, t = _reference_hypotheses(strat, ctx, det, exclude)
+        seen["detections"] += 1
+        seen["ambiguous"] += a.ambiguous
+        seen["tempered"] += a.tempered
+        seen["multi"] += len(a.cand) >= 2
+        assert (a.ambiguous, a.tempered, a.alpha_t) == (t.ambiguous, t.tempered, t.alpha_t)
+        assert a.entropy == pytest.approx(t.entropy, abs=1e-12)
+        np.testing.assert_array_equal(a.cand, g.indices)
+        for got, want in (
+            (a.d2, g.d2),
+            (a.log_geo, g.log_geometric),
+            (a.log_sem, log_sem),
+            (a.log_prior, log_prior),
+            (a.log_lik, log_lik),
+            (a.posterior, t.posterior),
+            (a.weights, t.weights),
+        ):
+            np.testing.assert_allclose(got, want, atol=1e-12)
+
+    def checked(ctx, dets, excludes=None):
+        fast = frame_scorer(ctx, dets, excludes)
+        for i, (a, det) in enumerate(zip(fast, dets, strict=True)):
+            check(ctx, det, a, set() if excludes is None else excludes[i])
+            if excludes is None and len(a.cand) and i % 3 == 0:  # again, without its best
+                ex = {int(a.cand[int(np.argmax(a.weights[:-1]))])}
+                check(ctx, det, strat.score(ctx, det, ex), ex)
+                seen["excluded"] += 1
         return fast
 
     strat.score_frame = checked
     for frame in ds:
         est.step(frame)
-    assert seen["detections"] > 300 and seen["multi"] > 0
+    assert seen["detections"] > 300 and seen["multi"] > 0 and seen["excluded"] > 50
     if "tempering.ambiguity_entropy=0.2" in overrides:
         assert seen["ambiguous"] > 0 and seen["tempered"] > 0

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..crp import Tempered, crp_log_prior, fixed_log_prior, temper
+from ..crp import Tempered, temper
 from .base import DetectionInput, FrameContext, Hypotheses, resolve_exclusive
 
 
@@ -36,37 +36,22 @@ class ProbabilisticStrategy:
     null_component: bool = True
 
     def score(self, ctx: FrameContext, det: DetectionInput, exclude: set[int]) -> Hypotheses:
-        g = ctx.gate(det, exclude)
-        cand = g.indices
-        log_sem = np.log(np.maximum(g.semantic, 1e-300))
-        if self.use_crp:
-            log_prior = crp_log_prior(ctx.counts[cand], self.alpha)
-        else:
-            log_prior = fixed_log_prior(len(cand), self.fixed_null_weight)
-        log_lik = np.concatenate((g.log_geometric + log_sem, (ctx.log_new_likelihood,)))
-        t = self._temper(log_prior, log_lik)
-        return Hypotheses(
-            det=det,
-            cand=cand,
-            d2=g.d2,
-            log_geo=g.log_geometric,
-            log_sem=log_sem,
-            log_prior=log_prior,
-            log_lik=log_lik,
-            posterior=t.posterior,
-            weights=t.weights,
-            ambiguous=t.ambiguous,
-            tempered=t.tempered,
-            alpha_t=t.alpha_t,
-            entropy=t.entropy,
-        )
+        """The hypotheses of one detection without the landmarks in ``exclude``."""
+        return self.score_frame(ctx, [det], [exclude])[0]
 
     def associate(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
         return resolve_exclusive(self, ctx, self.score_frame(ctx, dets))
 
-    def score_frame(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
-        """:meth:`score` of every detection of a frame (nothing excluded) in one vectorised
-        pass: the same formulas (DESIGN.md §2.2-§2.5) on a ``(D, C_max + 1)`` table whose row
+    def score_frame(
+        self,
+        ctx: FrameContext,
+        dets: Sequence[DetectionInput],
+        excludes: Sequence[set[int]] | None = None,
+    ) -> list[Hypotheses]:
+        """The hypotheses of every detection of a frame (without the landmarks in
+        ``excludes[i]`` for detection ``i``; none by default) in one vectorised pass: the CRP
+        or fixed prior, the likelihoods and the posterior (DESIGN.md §2.2-§2.5) of
+        :mod:`..crp`, on a ``(D, C_max + 1)`` table whose row
         ``i`` holds detection ``i``'s ``C_i`` candidates then "new" in column ``C_i`` (the
         rest is padding: prior weight 0, likelihood ``-inf``). Per-detection numpy calls on
         a handful of hypotheses cost more than the arithmetic; this makes one call per
@@ -75,7 +60,10 @@ class ProbabilisticStrategy:
         D = len(dets)
         if D == 0:
             return []
-        gates = [ctx.gate(det, set()) for det in dets]
+        if excludes is None:
+            gates = [ctx.gate(det, set()) for det in dets]
+        else:
+            gates = [ctx.gate(det, ex) for det, ex in zip(dets, excludes, strict=True)]
         C = np.fromiter((len(g.indices) for g in gates), dtype=np.int64, count=D)
         n = C + 1  # hypotheses per detection
         width = int(n.max())
