@@ -178,12 +178,13 @@ class BackendConfig(_Section):
         "frame); in between, poses are predicted by odometry and the front-end gates "
         "against its closed-form means (DESIGN.md §3; docs/benchmarks.md measures it)",
     )
-    update_on_revisit: int = Field(
-        20,
+    update_on_revisit: float = Field(
+        1.0,
         ge=0,
-        description="also update in a frame that re-observes a landmark unseen for at least "
-        "this many frames (a revisit: the correction it brings reaches the next pose "
-        "prediction at once); 0: never",
+        description="also update in a frame that re-observes a landmark when the odometry "
+        "variance accumulated since it was last seen (translation + range^2 x rotation) is at "
+        "least this many times the detection's variance (trace R): a revisit, whose "
+        "correction then reaches the next pose prediction at once; 0: never",
     )
     update_max_pending: int = Field(
         200,

@@ -88,6 +88,9 @@ class Estimator:
         self._traj_tail: list[np.ndarray] = []  # poses reported since (predictions)
         self._last_update = -1  # frame of the last back-end update
         self._revisit_due = False  # this frame re-observed a landmark after a long absence
+        # accumulated odometry variance (translation, rotation) up to each frame (_drifted_since)
+        self._drift_now = (0.0, 0.0)
+        self._drift_at: dict[int, tuple[float, float]] = {}
         self._P_prev: np.ndarray | None = None  # predicted covariance of a pending pose
         self._t_start: float | None = None
         self._frame_gates: list[GateResult] = []
@@ -164,6 +167,11 @@ class Estimator:
         lc_changed, lc_removed = (set(), []) if first else self._revisit()
         T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
         self.backend.add_pose(frame.index, T_pred, None if first else frame.odometry)
+        Q = frame.odometry.covariance
+        dt, dr = (0.0, 0.0) if first else (float(np.trace(Q[3:, 3:])), float(np.trace(Q[:3, :3])))
+        ct, cr = self._drift_now
+        self._drift_now = (ct + dt, cr + dr)
+        self._drift_at[frame.index] = self._drift_now
 
         P_pred = None
         needs_P = getattr(self.strategy, "needs_pose_covariance", False)
@@ -238,7 +246,8 @@ class Estimator:
         )
 
     def _update_due(self, frame: int) -> bool:
-        """The back-end update schedule (``backend.update_every``, ``update_on_revisit``,
+        """The back-end update schedule (``backend.update_every``, ``update_on_revisit``
+        (:meth:`_drifted_since`),
         ``update_max_pending``): iSAM2 takes the pending factors every ``update_every``
         frames, and at once in a frame that re-observes a landmark after a long absence (a
         revisit, whose correction should reach the next pose prediction) or when many
@@ -252,6 +261,25 @@ class Estimator:
             or revisit
             or self.backend.num_pending() >= cfg.update_max_pending
         )
+
+    def _drifted_since(self, j: int, det: DetectionInput) -> bool:
+        """Is re-observing landmark ``j`` with ``det`` a revisit (``backend.update_on_revisit``)?
+
+        The pose's uncertainty relative to ``j`` is what the odometry added since ``j`` was
+        last seen: its translation variance plus the rotation variance times the squared range
+        of the detection (a heading error moves the landmark's prediction by range x angle),
+        summed over the frames in between. The revisit's correction is worth an immediate
+        update once that exceeds ``update_on_revisit`` times the detection's own variance
+        (trace of ``R``): only then does it move the pose by more than the detection's noise.
+        Counted in variance, not frames, the rule holds at any frame rate."""
+        ratio = self.config.backend.update_on_revisit
+        if not ratio:
+            return False
+        t0, r0 = self._drift_at.get(int(self.map.last_seen[j]), self._drift_now)
+        t1, r1 = self._drift_now
+        z = det.z
+        drift = (t1 - t0) + float(z @ z) * (r1 - r0)
+        return drift >= ratio * float(det.R[0, 0] + det.R[1, 1] + det.R[2, 2])
 
     def _update_backend(
         self, frame: int, changed: set[int]
@@ -382,8 +410,7 @@ class Estimator:
             decision = Decision.NEW
         else:
             j = cand[k_dom]
-            gap = cfg.backend.update_on_revisit
-            if gap and frame - int(self.map.last_seen[j]) >= gap:
+            if not self._revisit_due and self._drifted_since(j, det):
                 self._revisit_due = True
             w_min = cfg.frontend.min_component_weight
             kept = [k for k in range(len(cand)) if weights[k] >= w_min]

@@ -200,15 +200,18 @@ def _still_frames(n: int, seen: set[int]) -> list:
 
 
 def test_update_is_forced_by_a_revisit_or_many_pending_factors() -> None:
-    """A frame that re-observes a landmark unseen for ``update_on_revisit`` frames updates the
-    back-end at once; so does a pending count reaching ``update_max_pending``."""
+    """A frame that re-observes a landmark after the odometry added ``update_on_revisit``
+    times the detection's variance updates the back-end at once; so does a pending count
+    reaching ``update_max_pending``."""
+    # per frame the odometry adds 3e-4 m^2 + (2 m)^2 x 3e-4 rad^2 = 1.5e-3 m^2; trace R = 0.03:
+    # from frame 4 to 30 that is 0.039, 1.3 times the detection's variance
     frames = _still_frames(40, {0, 1, 2, 3, 4, 30})
     classes = ("chair", "table")
-    for gap, expected in ((20, [30]), (0, []), (27, [])):
+    for ratio, expected in ((1.0, [30]), (1.25, [30]), (0, []), (1.4, [])):
         cfg = build_config(
-            overrides={"backend.update_every": 1000, "backend.update_on_revisit": gap}
+            overrides={"backend.update_every": 1000, "backend.update_on_revisit": ratio}
         )
-        assert _steps_with_update(Estimator(cfg, classes), frames) == expected, gap
+        assert _steps_with_update(Estimator(cfg, classes), frames) == expected, ratio
     cfg = build_config(overrides={"backend.update_every": 1000, "backend.update_max_pending": 10})
     est = Estimator(cfg, classes)
     updated = _steps_with_update(est, frames)
