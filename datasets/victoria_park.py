@@ -56,6 +56,11 @@ from typing import Any, TypeVar, overload
 import numpy as np
 
 from bpda_slam.core.geometry import T_planar
+from bpda_slam.core.odometry_calibration import (
+    CalibrationError,
+    OdometryModel,
+    calibrate_odometry,
+)
 from bpda_slam.core.types import (
     Detection,
     Frame,
@@ -750,11 +755,51 @@ def detection_covariance_3x3(C: np.ndarray) -> np.ndarray:
     return R
 
 
+def positive_float_or_auto(text: str) -> float | str:
+    """Parse ``auto`` or a finite number > 0."""
+    if text == "auto":
+        return text
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError("must be 'auto' or a positive number")
+    return value
+
+
 _PARAMS: dict[str, tuple[Callable[[str], Any], Any, str]] = {
     "frames": (non_negative_int, 0, "number of frames to keep from the start; 0 keeps all"),
     "reference": (choice("gaussian", "robust"), "gaussian", "the batch solution used as reference"),
     "sensor": (choice("observed", "none"), "observed", "sensor model from the data, or none"),
+    "odometry": (
+        choice("calibrated", "file"),
+        "calibrated",
+        "odometry steps and covariance self-calibrated from the detections, or the file's",
+    ),
+    "odometry_scale": (
+        positive_float_or_auto,
+        "auto",
+        "factor on the calibrated odometry covariance; auto = 1 / the calibrated detection "
+        "scale (the noise in the units of the file's detection covariance)",
+    ),
 }
+
+_CALIBRATIONS: dict[tuple[str, int, int], OdometryModel] = {}
+
+
+def odometry_model(log: VictoriaParkLog) -> OdometryModel:
+    """The self-calibrated odometry model of ``log`` (:func:`calibrate_odometry`: detections
+    and odometry only, no landmark ids), computed once per process and file (about 4 s)."""
+    st = log.path.stat()
+    key = (str(log.path), int(st.st_size), int(st.st_mtime_ns))
+    model = _CALIBRATIONS.get(key)
+    if model is None:
+        try:
+            model = calibrate_odometry(log.odometry, log.obs_frame, log.obs_xy, log.obs_cov)
+        except CalibrationError as exc:
+            raise VictoriaParkError(
+                f"{log.path}: odometry=calibrated: {exc} (use odometry=file)"
+            ) from exc
+        _CALIBRATIONS[key] = model
+    return model
 
 
 def open_victoria_park(name: str, params: dict[str, str]) -> InMemoryDataset:
@@ -787,13 +832,14 @@ def build_dataset(
     order = np.argsort(log.obs_frame, kind="stable")
     starts = np.searchsorted(log.obs_frame[order], np.arange(n + 1))
     probs = np.ones(1)
+    steps, steps_cov, calibration = odometry_steps(log, p)
 
     def build(k: int) -> Frame:
         if k == 0:
             odom = Odometry(np.eye(4), INITIAL_VARIANCE * np.eye(6))
         else:
-            dx, dy, dth = log.odometry[k - 1]
-            odom = Odometry(T_planar(dx, dy, dth), odometry_covariance_6x6(log.odometry_cov[k - 1]))
+            dx, dy, dth = steps[k - 1]
+            odom = Odometry(T_planar(dx, dy, dth), odometry_covariance_6x6(steps_cov[k - 1]))
         dets = tuple(
             Detection(
                 position=np.array([log.obs_xy[m, 0], log.obs_xy[m, 1], 0.0]),
@@ -837,6 +883,8 @@ def build_dataset(
         "params": dict(p),
         **stats,
     }
+    if calibration is not None:
+        extra["odometry_calibration"] = calibration
     return InMemoryDataset(
         name=spec,
         class_names=CLASS_NAMES,
@@ -846,6 +894,35 @@ def build_dataset(
         description=description,
         extra=extra,
     )
+
+
+def odometry_steps(
+    log: VictoriaParkLog, p: dict[str, Any]
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any] | None]:
+    """The odometry steps (N-1, 3), their (x, y, theta) covariances (N-1, 3, 3) and, for
+    ``odometry=calibrated``, a summary of the calibration (``extra["odometry_calibration"]``).
+
+    ``file``: the file's steps and covariance. ``calibrated``: the steps corrected for the
+    systematic errors :func:`odometry_model` finds, with its noise model times
+    ``odometry_scale``. ``auto`` takes ``1 / detection_scale``: the calibration measures the
+    odometry noise *and* how much smaller the detections' noise is than the file's ``0.4 I``
+    between nearby frames; the data set keeps the file's detection covariance (it has to cover
+    the error of a tree's centre between viewpoints far apart, which short-horizon pairs do not
+    show), so the odometry's covariance is put in the same units: the ratio of the two is the
+    one the data measured. ``relative_pose_scale`` in the summary is the factor that turns the
+    given covariance back into metres and radians (for ``frontend.relative_pose_scale``).
+    """
+    if p["odometry"] == "file":
+        return np.asarray(log.odometry), np.asarray(log.odometry_cov), None
+    model = odometry_model(log)
+    scale = p["odometry_scale"]
+    scale = 1.0 / model.noise.detection_scale if scale == "auto" else float(scale)
+    summary: dict[str, Any] = {
+        **model.as_dict(),
+        "odometry_scale": scale,
+        "relative_pose_scale": 1.0 / scale,
+    }
+    return model.corrected(log.odometry), scale * model.step_covariances(log.odometry), summary
 
 
 def list_victoria_park() -> list[DatasetInfo]:

@@ -85,10 +85,8 @@ def test_victoria_park_counts(vp_log: vp.VictoriaParkLog) -> None:
     assert not set(vp_log.landmark_ids.tolist()) & set(vp_log.pose_ids.tolist())
 
 
-def test_victoria_park_frames_and_covariances(
-    vp_full: InMemoryDataset, vp_log: vp.VictoriaParkLog
-) -> None:
-    ds = vp_full
+def test_victoria_park_frames_and_covariances(vp_cache: Path, vp_log: vp.VictoriaParkLog) -> None:
+    ds = vp.open_victoria_park("", {"odometry": "file"})
     assert len(ds) == VP_POSES
     assert ds.class_names == ("tree",)
     assert sum(len(f.detections) for f in ds) == VP_OBSERVATIONS
@@ -116,6 +114,39 @@ def test_victoria_park_frames_and_covariances(
     m = int(np.flatnonzero(vp_log.obs_frame == vp_log.obs_frame.min())[0])
     assert np.allclose(first.position, [*vp_log.obs_xy[m], 0.0])
     assert np.allclose(first.covariance[:2, :2], vp_log.obs_cov[m])
+
+
+def test_victoria_park_calibrated_odometry(
+    vp_full: InMemoryDataset, vp_log: vp.VictoriaParkLog
+) -> None:
+    """The default ``odometry=calibrated``: the steps corrected for the systematic errors the
+    self-calibration finds (no landmark ids), its noise model in the units of the file's
+    detection covariance (``odometry_scale=auto``)."""
+    cal = vp_full.extra["odometry_calibration"]
+    model = vp.odometry_model(vp_log)
+    steps = model.corrected(vp_log.odometry)
+    Q3 = model.step_covariances(vp_log.odometry) * cal["odometry_scale"]
+    assert cal["odometry_scale"] == pytest.approx(1.0 / model.noise.detection_scale)
+    assert cal["relative_pose_scale"] == pytest.approx(model.noise.detection_scale)
+    for k in (1, 500, VP_POSES - 1):
+        f = vp_full[k]
+        assert np.allclose(f.odometry.T_prev_curr, T_planar(*steps[k - 1]))
+        Q = f.odometry.covariance
+        assert Q[3, 3] == pytest.approx(Q3[k - 1, 0, 0]) and Q[2, 2] == pytest.approx(
+            Q3[k - 1, 2, 2]
+        )
+    # what the data say (docs/datasets.md): a sideways slip and a heading drift many standard
+    # errors from zero, detections far more repeatable than the file's 0.4 m^2, and per-step
+    # noise well above the file's placeholder (1 cm, 2 mm, 2 mrad)
+    assert cal["slip_y"] > 5 * cal["slip_y_se"] and cal["drift_theta"] > 5 * cal["drift_theta_se"]
+    assert cal["detection_scale"] < 0.05
+    assert cal["sigma_y"] > 0.002 and cal["pairs"] > 1000
+    assert 0.8 < cal["nis_median"] < 1.8
+    scaled = vp.open_victoria_park("", {"frames": "5", "odometry_scale": "2"})
+    assert scaled.name == "victoria-park?frames=5&odometry_scale=2"
+    np.testing.assert_allclose(
+        scaled[3].odometry.covariance[3, 3], 2 * model.step_covariances(vp_log.odometry)[2, 0, 0]
+    )
 
 
 def test_victoria_park_reference(vp_full: InMemoryDataset, vp_log: vp.VictoriaParkLog) -> None:
@@ -196,6 +227,9 @@ def test_victoria_park_prefix_and_params(vp_full: InMemoryDataset) -> None:
         ({"frames": "x"}, ["'frames'"]),
         ({"frames": str(VP_POSES + 1)}, ["'frames'", str(VP_POSES)]),
         ({"reference": "best"}, ["'reference'", "gaussian, robust"]),
+        ({"odometry": "raw"}, ["'odometry'", "calibrated, file"]),
+        ({"odometry_scale": "0"}, ["'odometry_scale'"]),
+        ({"odometry_scale": "x"}, ["'odometry_scale'"]),
         ({"seed": "x"}, ["'seed'"]),
     ]:
         with pytest.raises(DatasetError) as err:
