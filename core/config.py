@@ -52,6 +52,20 @@ class FrontendConfig(_Section):
         description="also add the predicted pose's marginal, J P J^T, to Rw (iSAM2 marginal of "
         "the previous pose through the odometry): gates widen as the trajectory drifts",
     )
+    relative_pose_uncertainty: bool = Field(
+        False,
+        description="add to each landmark's covariance in the gate the odometry's uncertainty "
+        "since the landmark was last seen (J P_rel J^T; core/relative_uncertainty.py): gates "
+        "widen for revisited landmarks only. Honest only with an honest odometry covariance",
+    )
+    relative_pose_scale: float = Field(
+        1.0,
+        gt=0,
+        description="factor on the odometry covariance for relative_pose_uncertainty: 1 when "
+        "the covariance is the step's absolute uncertainty; a data set whose odometry "
+        "covariance is expressed relative to conservative detection covariances says which "
+        "factor makes it absolute (victoria-park: extra['odometry_calibration'])",
+    )
     min_component_weight: float = Field(0.05, ge=0, le=1)
     confusion: list[list[float]] | None = Field(
         None, description="optional KxK classifier confusion C[true, predicted] for c_ij"

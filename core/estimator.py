@@ -21,6 +21,7 @@ from .config import Config, Strategy
 from .crp import log_new_likelihood
 from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
 from .landmarks import CONFIRMED, DISCARDED, LandmarkMap
+from .relative_uncertainty import OdometryCovarianceTrack, gate_inflation
 from .revisit import Correction, find_correction
 from .strategies import DetectionInput, FrameContext, Hypotheses, make_strategy
 from .types import (
@@ -104,6 +105,10 @@ class Estimator:
         self._rng = np.random.default_rng(config.seed)
         self.loop_closures: list[dict[str, float | int]] = []
         self._lc_candidate: tuple[float, np.ndarray] | None = None  # (path, transform)
+        self._odo_track = (
+            OdometryCovarianceTrack() if fe.relative_pose_uncertainty else None
+        )  # frontend.relative_pose_uncertainty
+        self._T_gate: np.ndarray | None = None  # the predicted pose of the frame being gated
 
     # ------------------------------------------------------------------ gate
     def _gate(self, det: DetectionInput, exclude: set[int], only: int | None = None) -> GateResult:
@@ -136,6 +141,9 @@ class Estimator:
         s = np.array([d.s for d in dets])
         lam = np.linalg.eigvalsh(Rw)[:, -1]
         radii = np.sqrt(self.d2_max * (m.max_covariance_eig + lam))
+        covs = m.cov
+        if self._odo_track is not None and self._T_gate is not None:
+            covs, radii = self._relative_gate(zw, radii)
         cands = m.index.query_ball_many(zw, radii)
         return joint_gate_batch(
             zw,
@@ -143,12 +151,33 @@ class Estimator:
             s,
             cands,
             m.mean,
-            m.cov,
+            covs,
             m.a,
             self.d2_max,
             self.config.frontend.semantic_gate,
             self.confusion,
         )
+
+    def _relative_gate(self, zw: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``frontend.relative_pose_uncertainty`` (:mod:`.relative_uncertainty`): the landmark
+        covariances for the gate with ``J P_rel J^T`` added, ``P_rel`` the odometry's
+        uncertainty since each landmark was last seen, and the query radii widened by the
+        largest such term among the landmarks that can reach a detection."""
+        m, T = self.map, self._T_gate
+        assert self._odo_track is not None and T is not None
+        ids = m.active_ids()
+        if not len(ids):
+            return m.cov, radii
+        extra = gate_inflation(m.mean[ids], T, self._odo_track.relative_body(m.last_seen[ids], T))
+        lam = np.linalg.eigvalsh(extra)[:, -1]
+        covs = m.cov.copy()
+        covs[ids] += extra
+        # landmark j can pass detection i only if |zw_i - mu_j|^2 <= d2_max * (the largest
+        # eigenvalues of Sigma_j, Rw_i and extra_j): radii already hold the first two
+        d2 = np.sum((zw[:, None, :] - m.mean[ids][None]) ** 2, axis=2)
+        reach = d2 <= self.d2_max * (m.max_covariance_eig + lam[None]) + radii[:, None] ** 2
+        widen = np.where(reach, lam[None], 0.0).max(axis=1)
+        return covs, np.sqrt(radii**2 + self.d2_max * widen)
 
     # ------------------------------------------------------------------ step
     def step(self, frame: Frame) -> StepResult:
@@ -164,6 +193,11 @@ class Estimator:
         lc_changed, lc_removed = (set(), []) if first else self._revisit()
         T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
         self.backend.add_pose(frame.index, T_pred, None if first else frame.odometry)
+        if self._odo_track is not None:
+            scale = self.config.frontend.relative_pose_scale
+            Q = None if first else scale * frame.odometry.covariance
+            self._odo_track.push(frame.index, T_pred, Q)
+            self._T_gate = T_pred
 
         P_pred = None
         needs_P = getattr(self.strategy, "needs_pose_covariance", False)

@@ -215,3 +215,44 @@ def test_update_is_forced_by_a_revisit_or_many_pending_factors() -> None:
     assert updated and est.backend.num_pending() < 10
     out = est.finish()  # the pending rest is submitted and converged
     assert len(out.frames) == 40 and est.backend.num_pending() == 0
+
+
+def test_relative_pose_uncertainty_widens_only_old_landmarks(small) -> None:
+    """``frontend.relative_pose_uncertainty``: a landmark's gate covariance gains the
+    odometry's uncertainty since it was last seen (core/relative_uncertainty.py), times
+    ``relative_pose_scale``: nothing for one seen in the last frame, more for older ones."""
+    cfg = build_config(
+        overrides=["frontend.relative_pose_uncertainty=true", "frontend.relative_pose_scale=4"]
+    )
+    est = Estimator(cfg, small.class_names, small.sensor)
+    for frame in list(small)[:100]:
+        est.step(frame)
+    m = est.map
+    ids = m.active_ids()
+    zw = m.mean[ids[:1]]
+    radii = np.ones(1)
+    covs, wide = est._relative_gate(zw, radii)
+    extra = np.trace(covs[ids] - m.cov[ids], axis1=1, axis2=2)
+    recent = m.last_seen[ids] == est._last_frame
+    assert recent.any() and (~recent).any()
+    np.testing.assert_allclose(extra[recent], 0.0, atol=1e-12)
+    age = est._last_frame - m.last_seen[ids]
+    assert np.all(extra[~recent] > 0)
+    oldest, newest = int(np.argmax(age)), int(np.argmin(np.where(recent, np.inf, age)))
+    assert extra[oldest] > extra[newest]
+    assert wide[0] >= radii[0]
+    # the scale multiplies the odometry covariance
+    est1 = Estimator(
+        build_config(overrides=["frontend.relative_pose_uncertainty=true"]),
+        small.class_names,
+        small.sensor,
+    )
+    for frame in list(small)[:100]:
+        est1.step(frame)
+    covs1, _ = est1._relative_gate(zw, radii)
+    old = ids[~recent][:3]
+    np.testing.assert_allclose(
+        covs[old] - m.cov[old], 4 * (covs1[old] - est1.map.cov[old]), rtol=1e-6
+    )
+    out = run(small, cfg)
+    assert out.metrics["association_accuracy"] > 0.9

@@ -1,8 +1,10 @@
-"""Self-calibration of a planar odometry model (core/odometry_calibration.py) on synthetic
-chains with a known answer."""
+"""Self-calibration of a planar odometry model (core/odometry_calibration.py) and the relative
+pose uncertainty of the gate (core/relative_uncertainty.py), on synthetic chains with a known
+answer."""
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -13,6 +15,11 @@ from bpda_slam.core.odometry_calibration import (
     calibrate_odometry,
     dead_reckoning,
     find_pairs,
+)
+from bpda_slam.core.relative_uncertainty import (
+    OdometryCovarianceTrack,
+    adjoint,
+    gate_inflation,
 )
 
 SIGMA = np.array([0.03, 0.02, 0.004])  # x, y (m), theta (rad) per step
@@ -119,3 +126,51 @@ def test_too_few_pairs_is_an_error() -> None:
         calibrate_odometry(m, np.array([3]), np.array([[5.0, 0.0]]), np.eye(2)[None] * 0.4)
     with pytest.raises(CalibrationError, match="odometry"):
         find_pairs(np.zeros((5, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2, 2)))
+
+
+# ---------------------------------------------------------------------- relative uncertainty
+def test_adjoint_matches_gtsam() -> None:
+    T = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.3, -0.2, 1.1), np.array([2.0, -1.0, 0.4]))
+    np.testing.assert_allclose(adjoint(T.matrix()), T.AdjointMap(), atol=1e-12)
+
+
+def test_relative_covariance_equals_propagation_from_the_last_sighting() -> None:
+    """``C(t) - C(f)`` in the body frame is the covariance propagated step by step from zero
+    at frame ``f`` (``P <- Ad(delta^-1) P Ad^T + Q``, the estimator's own prediction)."""
+    rng = np.random.default_rng(0)
+    track = OdometryCovarianceTrack()
+    T = np.eye(4)
+    track.push(0, T, None)
+    P = {f: np.zeros((6, 6)) for f in (0, 4, 9)}
+    for k in range(1, 15):
+        delta = T_planar(0.5 + 0.1 * rng.random(), 0.02, rng.normal(0, 0.2))
+        A = rng.normal(size=(6, 6)) * 0.01
+        Q = A @ A.T + 1e-6 * np.eye(6)
+        T = T @ delta
+        track.push(k, T, Q)
+        Ad = gtsam.Pose3(delta).inverse().AdjointMap()
+        for f in P:
+            if k > f:
+                P[f] = Ad @ P[f] @ Ad.T + Q
+    rel = track.relative_body(np.array(list(P)), T)
+    for i, f in enumerate(P):
+        np.testing.assert_allclose(rel[i], P[f], atol=1e-10)
+    assert np.allclose(track.relative_body(np.array([14]), T), 0.0)
+
+
+def test_gate_inflation_is_the_point_jacobian() -> None:
+    """``J P J^T`` with ``J`` the derivative of ``T Exp(xi) p`` (central differences through
+    gtsam's retract), for a landmark at world position ``mu`` with ``p = T^-1 mu``."""
+    T = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.1, -0.2, 0.7), np.array([1.0, -2.0, 0.5]))
+    mu = np.array([[4.0, 1.0, 0.3], [-2.0, 5.0, 1.0]])
+    A = np.random.default_rng(1).normal(size=(6, 6)) * 0.05
+    P = A @ A.T
+    S = gate_inflation(mu, T.matrix(), np.stack([P, P]))
+    for n, m in enumerate(mu):
+        p = T.transformTo(m)
+        J = np.zeros((3, 6))
+        for k in range(6):
+            e = np.zeros(6)
+            e[k] = 1e-6
+            J[:, k] = (T.retract(e).transformFrom(p) - T.retract(-e).transformFrom(p)) / 2e-6
+        np.testing.assert_allclose(S[n], J @ P @ J.T, atol=1e-8)
