@@ -31,9 +31,18 @@ conversion for users; in short:
   (maximum observed range rounded up to the metre, symmetric field of view rounded up to 10
   degrees); ``sensor=none`` gives ``None``.
 
+- ``odometry``: the file's covariance is a placeholder (one constant on every line, 12-22 sigma
+  too small). By default (``odometry=calibrated``) the steps are corrected for the systematic
+  errors and get the noise model that :func:`~bpda_slam.core.odometry_calibration.
+  calibrate_odometry` finds from the detections' short-horizon re-observations (no landmark
+  ids), in the units of the file's detection covariance (``odometry_scale=auto``:
+  :func:`odometry_steps`); ``odometry=file`` keeps the file's.
+
 Parameters (``victoria-park?frames=500&reference=robust``): ``frames`` keeps a prefix,
 ``reference`` picks the Gaussian (default) or the robust (Cauchy) batch solution as reference,
-``sensor`` is ``observed`` or ``none``; ``seed`` is accepted and ignored. Every error is a
+``sensor`` is ``observed`` or ``none``, ``odometry`` is ``calibrated`` or ``file`` and
+``odometry_scale`` ``auto`` or a factor on the calibrated covariance; ``seed`` is accepted and
+ignored. Every error is a
 :class:`VictoriaParkError` (a ``DatasetError``) naming the file, line and field, or the
 parameter.
 
