@@ -56,10 +56,12 @@ QR fails too. ``"CHOLESKY"`` and ``"QR"`` fix one factorisation for the whole ru
 from __future__ import annotations
 
 import bisect
+import functools
 import re
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import gtsam
 import numpy as np
@@ -79,6 +81,23 @@ _CHR_SHIFT = 56  # gtsam.Symbol keys: the character in the top byte, the index b
 _INDEX_MASK = (1 << _CHR_SHIFT) - 1
 _INDETERMINATE = re.compile(r"indetermina(?:n)?te", re.IGNORECASE)
 _NEAR_VARIABLE = re.compile(r"near variable\s+(\d+)")
+
+
+
+_M = TypeVar("_M", bound=Callable[..., Any])
+
+
+def _adopts_final(method: _M) -> _M:
+    """A :class:`Backend` method that changes the graph or uses iSAM2: after
+    :meth:`Backend.finalize`, iSAM2 is first rebuilt at the final estimate
+    (:meth:`Backend._adopt_final`), so that pending changes refer to its factors."""
+
+    @functools.wraps(method)
+    def wrapper(self: Backend, *args: Any, **kwargs: Any) -> Any:
+        self._adopt_final()
+        return method(self, *args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 class BackendError(RuntimeError):
@@ -218,6 +237,7 @@ class Backend:
         self._dropped: set[int] = set()  # landmarks whose iSAM2 factor count reached zero
         self._removed_since_update: set[int] = set()
         self._estimate: gtsam.Values | None = None  # calculateEstimate() after the last update
+        self._final: gtsam.Values | None = None  # finalize()'s result, until iSAM2 is used again
         self._delta: np.ndarray | None = None  # iSAM2's deltas after the last update
         self._isam_updates = 0  # updates of the current iSAM2 object (its relinearize_skip)
 
@@ -248,6 +268,7 @@ class Backend:
     @property
     def isam(self) -> gtsam.ISAM2:
         """The current iSAM2 object (replaced after a recovery); for inspection only."""
+        self._adopt_final()
         return self._isam
 
     @property
@@ -286,6 +307,7 @@ class Backend:
         return dict(self._detections)
 
     # ------------------------------------------------------------------ building the graph
+    @_adopts_final
     def add_pose(
         self, frame: int, T_world_body_init: np.ndarray, odometry: Odometry | None
     ) -> None:
@@ -319,6 +341,7 @@ class Backend:
         self._frames.append(frame)
         self._pose_pending[frame] = pose
 
+    @_adopts_final
     def add_landmark(self, j: int, p_world_init: np.ndarray) -> None:
         """Declare landmark ``L(j)`` initialised at ``p_world_init`` (3,). It enters iSAM2
         with the first factor that involves it."""
@@ -333,6 +356,7 @@ class Backend:
         self._landmarks_known.add(j)
         self._landmark_hold[j] = p.copy()
 
+    @_adopts_final
     def add_semantic_factor(
         self,
         frame: int,
@@ -379,6 +403,7 @@ class Backend:
         self._detections[(frame, detection_index)] = handle
         return handle
 
+    @_adopts_final
     def set_decouple_pose(self, handle: int, decouple_pose: bool) -> None:
         """Rebuild semantic factor ``handle`` with a new ``decouple_pose`` (e.g. the adaptive
         mode coupling a landmark once it has been seen often enough)."""
@@ -389,12 +414,14 @@ class Backend:
         self._unregister(handle)
         self._register(self._semantic_entry(new), handle)
 
+    @_adopts_final
     def remove_semantic_factor(self, handle: int) -> None:
         """Remove one semantic factor (its detection no longer constrains the graph)."""
         spec = self.semantic_factor(handle)
         self._unregister(handle)
         del self._detections[(spec.frame, spec.detection_index)]
 
+    @_adopts_final
     def remove_landmark(self, j: int) -> list[tuple[int, int]]:
         """Remove ``L(j)`` and every factor that refers to it (DESIGN.md §2.7 discard).
 
@@ -421,6 +448,7 @@ class Backend:
         self._forget_landmark(j)
         return rejected
 
+    @_adopts_final
     def merge_landmark(self, j: int, into: int) -> None:
         """Replace ``L(j)`` by ``L(into)`` in every factor and remove ``L(j)`` (a landmark merge).
 
@@ -448,6 +476,7 @@ class Backend:
             self._register(self._semantic_entry(new), handle)
         self._forget_landmark(j)
 
+    @_adopts_final
     def reinitialize(self, poses: dict[int, np.ndarray], landmarks: dict[int, np.ndarray]) -> None:
         """Move the linearisation point of the given poses (4x4) and landmarks (3,) and
         re-linearise every factor there (a loop closure after drift, :mod:`.revisit`).
@@ -478,6 +507,7 @@ class Backend:
         self._relinearize_all()
 
     # ------------------------------------------------------------------ solving
+    @_adopts_final
     def update(self) -> float:
         """Submit what was added, removed or needs re-linearising since the last update;
         returns the milliseconds spent. Recovers from an indeterminate system (module
@@ -488,24 +518,38 @@ class Backend:
         self.update_ms.append(ms)
         return ms
 
+    @_adopts_final
     def finalize(self) -> int:
         """Iterate until the estimate changes by less than ``final_tolerance`` (max abs change
         of a rotation entry, a translation or a landmark coordinate) or
         ``final_max_iterations`` (DESIGN.md §3); returns the iterations used. Pending changes
         are submitted first (not counted).
 
-        With python linearisation each iteration is a full Gauss-Newton step: iSAM2 is
-        rebuilt with every factor linearised at the current estimate (each semantic factor
-        choosing its winner there); this converges to the batch optimum (1e-7 in the tests)
-        for one batch linearisation per iteration. With ``CustomFactor`` semantic factors it
-        is plain ``isam.update()`` calls, which stop short: iSAM2 never relinearises a
-        variable whose delta is below ``relinearize_threshold``, leaving the estimate about
-        ``threshold**2`` (1e-4 at 0.01) from the optimum.
+        With python linearisation each iteration is a full Gauss-Newton step: every factor
+        linearised at the current estimate (each semantic factor choosing its winner there)
+        and the whole linear system solved (:meth:`_batch_iterations`); this converges to the
+        batch optimum (1e-7 in the tests) for one batch linearisation per iteration. The
+        result is what the estimates report; iSAM2 itself is rebuilt at it only if the
+        back-end is used again (:meth:`_adopt_final`). An indeterminate system falls back to
+        rebuilding iSAM2 at every iteration, which recovers (module docstring). With
+        ``CustomFactor`` semantic factors it is plain ``isam.update()`` calls, which stop
+        short: iSAM2 never relinearises a variable whose delta is below
+        ``relinearize_threshold``, leaving the estimate about ``threshold**2`` (1e-4 at 0.01)
+        from the optimum.
         """
         if self._pending or self._pending_remove or self._pose_pending:
             self.update()
         if not self._frames:
             return 0
+        if self.linearize_in_python:
+            try:
+                return self._batch_iterations()
+            except RuntimeError as exc:
+                if not _is_indeterminate(exc):
+                    raise BackendError(
+                        f"final iterations failed after frame {self._last_frame()}: "
+                        f"{_short(str(exc))}"
+                    ) from exc
         prev = self._estimate_arrays()
         for it in range(1, self.final_max_iterations + 1):
             if self.linearize_in_python:
@@ -513,14 +557,52 @@ class Backend:
             else:  # a rebuild would call every CustomFactor, each call costing O(N) here
                 self._submit(refresh=False)
             cur = self._estimate_arrays()
-            change = max(
-                (float(np.max(np.abs(a - b))) for a, b in zip(prev, cur, strict=True) if a.size),
-                default=0.0,
-            )
+            change = _max_change(prev, cur)
             prev = cur
             if change < self.final_tolerance:
                 return it
         return self.final_max_iterations
+
+    def _batch_iterations(self) -> int:
+        """Gauss-Newton on the whole graph, outside iSAM2: per iteration the odometry and
+        prior factors linearised by GTSAM, the semantic factors by
+        :func:`.linearize_detections` (bare Jacobian factors), one multifrontal solve, one
+        retraction. The same steps as rebuilding iSAM2 at every iteration (each rebuild is
+        a batch solve of the same linear system) without building an iSAM2 or wrapping a
+        factor for it: the final iterations took ~1 s of a 1,200-frame ``sim:office`` run
+        that way. Raises GTSAM's error on an indeterminate system (nothing is changed)."""
+        est = gtsam.Values(self._current_estimate())
+        semantic = [e for e in self._entries.values() if e.semantic is not None]
+        for entry in semantic:  # held landmarks a component refers to
+            self._working_values(est, entry.keys)
+        others = gtsam.NonlinearFactorGraph()
+        for entry in self._entries.values():
+            if entry.semantic is None and entry.factor is not None:
+                others.add(entry.factor)
+        factors = [e.semantic.factor for e in semantic]
+        prev = _arrays(est)
+        used = self.final_max_iterations
+        for it in range(1, self.final_max_iterations + 1):
+            linear = others.linearize(est)
+            for lin in linearize_detections(factors, est, containers=False):
+                linear.add(lin.factor)
+            est = est.retract(linear.optimize())
+            cur = _arrays(est)
+            change = _max_change(prev, cur)
+            prev = cur
+            if change < self.final_tolerance:
+                used = it
+                break
+        self._final = est
+        return used
+
+    def _adopt_final(self) -> None:
+        """After :meth:`finalize`'s batch iterations, before iSAM2 is used again: rebuild it
+        with every factor linearised at the final estimate."""
+        if self._final is None:
+            return
+        self._estimate, self._final = self._final, None
+        self._relinearize_all()
 
     # ------------------------------------------------------------------ estimates
     def pose(self, frame: int) -> np.ndarray:
@@ -532,6 +614,8 @@ class Backend:
             return pending.matrix()
         if not self._has_pose(frame):
             raise BackendError(f"frame {frame}: no pose")
+        if self._final is not None:
+            return self._final.atPose3(X(frame)).matrix()
         return self._isam.calculateEstimatePose3(X(frame)).matrix()
 
     def landmark(self, j: int) -> np.ndarray:
@@ -543,7 +627,11 @@ class Backend:
         ids = [int(j) for j in ids]
         out = np.empty((len(ids), 3))
         hold, isam, known = self._landmark_hold, self._isam, self._landmarks_known
+        final = self._final
         for row, j in enumerate(ids):
+            if final is not None and j in known and final.exists(L(j)):
+                out[row] = final.atPoint3(L(j))
+                continue
             held = hold.get(j)
             if held is not None:
                 out[row] = held
@@ -683,6 +771,8 @@ class Backend:
 
     # ------------------------------------------------------------------ internals: updates
     def _current_estimate(self) -> gtsam.Values:
+        if self._final is not None:
+            return self._final
         if self._estimate is None:
             self._estimate = self._isam.calculateEstimate()
         return self._estimate
@@ -1031,8 +1121,20 @@ class Backend:
         self.recovery_events.append(RecoveryEvent(self._last_frame(), _key_name(key), reason))
 
     def _estimate_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        est = self._current_estimate()
-        return gtsam.utilities.extractPose3(est), gtsam.utilities.extractPoint3(est)
+        return _arrays(self._current_estimate())
+
+
+def _arrays(est: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """Every pose (rows of ``extractPose3``) and landmark of ``est``."""
+    return gtsam.utilities.extractPose3(est), gtsam.utilities.extractPoint3(est)
+
+
+def _max_change(prev: tuple[np.ndarray, ...], cur: tuple[np.ndarray, ...]) -> float:
+    """Largest absolute change of an entry between two :func:`_arrays` of the same keys."""
+    return max(
+        (float(np.max(np.abs(a - b))) for a, b in zip(prev, cur, strict=True) if a.size),
+        default=0.0,
+    )
 
 
 __all__ = ["Backend", "BackendError", "RecoveryEvent", "SemanticSpec"]

@@ -521,7 +521,7 @@ class DetectionFactor:
 class LinearizedMixture(NamedTuple):
     """A max-mixture factor linearised at one point (:meth:`MaxMixtureFactor.linearize`)."""
 
-    factor: gtsam.LinearContainerFactor
+    factor: gtsam.LinearContainerFactor | gtsam.JacobianFactor
     keys: tuple[int, ...]
     winner: int
 
@@ -554,14 +554,19 @@ def linearize_many(
 
 
 def linearize_detections(
-    factors: Sequence[DetectionFactor], values: gtsam.Values
+    factors: Sequence[DetectionFactor], values: gtsam.Values, *, containers: bool = True
 ) -> list[LinearizedMixture]:
     """:func:`linearize_many` of the states of ``factors`` without building them: the
     components' whitening and constants come from each detection's factorised covariance,
     vectorised over all components (the null component's ``R * s**2`` has ``W / s`` and
-    ``0.5 log det`` larger by ``3 log s``). Equal to the per-state path to rounding."""
+    ``0.5 log det`` larger by ``3 log s``). Equal to the per-state path to rounding.
+
+    With ``containers=False`` each result's ``factor`` is the bare ``gtsam.JacobianFactor``
+    (for a linear solve of its own, :meth:`.Backend.finalize`), not wrapped for iSAM2."""
     n = len(factors)
-    if n < _BATCH_MIN:
+    if n == 0:
+        return []
+    if n < _BATCH_MIN and containers:
         return [f.state.linearize(values) for f in factors]
     sizes = [len(f._cweights) for f in factors]
     fidx = np.repeat(np.arange(n), sizes)
@@ -589,6 +594,7 @@ def linearize_detections(
         np.array([f._z_tuple for f in factors]),
         [f.decouple_pose for f in factors],
         values,
+        containers,
     )
 
 
@@ -602,6 +608,7 @@ def _linearize_table(
     z_rows: np.ndarray,
     decouple: list[bool],
     values: gtsam.Values,
+    containers: bool = True,
 ) -> list[LinearizedMixture]:
     """The vectorised linearisation of ``len(sizes)`` factors with ``sizes[i]`` components
     each: per component ``Wc`` (C, 6) the lower-triangular whitening entries
@@ -684,7 +691,8 @@ def _linearize_table(
         else:
             keys = (xkey, lkey)
             jf = gtsam.JacobianFactor(xkey, J_pose[i], lkey, J_point[i], rhs[i], _UNIT4)
-        out.append(LinearizedMixture(gtsam.LinearContainerFactor(jf, values), keys, k_local[i]))
+        lin = gtsam.LinearContainerFactor(jf, values) if containers else jf
+        out.append(LinearizedMixture(lin, keys, k_local[i]))
     return out
 
 

@@ -225,6 +225,43 @@ def test_finalize_converges_and_is_idempotent() -> None:
     assert backend.finalize() == 1  # already converged: one iteration shows no change
 
 
+def test_batch_final_iterations_equal_rebuilding_isam2_and_the_backend_goes_on() -> None:
+    """finalize()'s Gauss-Newton outside iSAM2 gives what rebuilding iSAM2 at every
+    iteration gives (the fallback for an indeterminate system); afterwards the back-end
+    takes new poses and factors as before (iSAM2 rebuilt at the final estimate first)."""
+    problem = square_problem(seed=5)
+    fast = run_backend(problem, Backend())
+    slow = Backend()
+
+    def indeterminate() -> int:
+        raise RuntimeError("the linear system is indeterminate (forced by the test)")
+
+    slow._batch_iterations = indeterminate  # type: ignore[method-assign]
+    run_backend(problem, slow)
+    f_frames, f_T = fast.trajectory()
+    s_frames, s_T = slow.trajectory()
+    assert np.array_equal(f_frames, s_frames)
+    np.testing.assert_allclose(f_T, s_T, atol=1e-10)
+    ids = fast.landmark_ids()
+    np.testing.assert_allclose(fast.landmarks(ids), slow.landmarks(ids), atol=1e-10)
+    for t in f_frames[::5]:
+        np.testing.assert_allclose(fast.pose(int(t)), slow.pose(int(t)), atol=1e-10)
+    # the estimate differs from the online one (the final iterations did something)
+    online = gtsam.utilities.extractPose3(fast._isam.calculateEstimate())
+    assert np.max(np.abs(online[:, 9:] - f_T[:, :3, 3])) > 1e-8
+    # and the back-end continues: one more pose observing a known landmark
+    t = len(problem.T_gt)
+    j = ids[0]
+    T_next = problem.T_dr[-1]
+    for b in (fast, slow):
+        b.add_pose(t, T_next, problem.odometry[-1])
+        z = transform_points(np.linalg.inv(b.pose(t - 1)), b.landmark(j))
+        b.add_semantic_factor(t, 0, z, R_DET, [(j, 0.9)], 0.1)
+        b.update()
+        b.finalize()
+    np.testing.assert_allclose(fast.trajectory()[1], slow.trajectory()[1], atol=1e-9)
+
+
 # ---------------------------------------------------------------------- removal
 def _live_keys(backend: Backend) -> set[int]:
     graph = backend.isam.getFactorsUnsafe()
