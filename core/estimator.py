@@ -11,6 +11,7 @@ No I/O happens here.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Sequence
 
@@ -484,9 +485,10 @@ class Estimator:
         prior = np.exp(h.log_prior).tolist()
         post = h.posterior.tolist()
         weights = h.weights.tolist()
-        cands = [
-            Candidate(j, d2, pr, lg, ls, po, w)
-            for j, d2, pr, lg, ls, po, w in zip(
+        # map() stops at the (C,) arrays; the (C + 1,) ones end with "new", appended below
+        cands = list(
+            map(
+                Candidate,
                 h.cand.tolist(),
                 h.d2.tolist(),
                 prior,
@@ -494,18 +496,17 @@ class Estimator:
                 h.log_sem.tolist(),
                 post,
                 weights,
-                strict=False,  # the (C + 1,) arrays end with "new", appended below
             )
-        ]
+        )
         cands.append(
             Candidate(
-                landmark=None,
-                d2=float("nan"),
-                prior=prior[-1],
-                log_geometric=float(h.log_lik[-1]) + self._log_K,
-                log_semantic=-self._log_K,
-                posterior=post[-1],
-                tempered_posterior=weights[-1],
+                None,  # landmark
+                math.nan,  # d2
+                prior[-1],
+                float(h.log_lik[-1]) + self._log_K,  # log_geometric: G0's density
+                -self._log_K,  # log_semantic: the uniform class likelihood
+                post[-1],
+                weights[-1],
             )
         )
         return AssociationRecord(

@@ -9,6 +9,7 @@ exact test runs on the few landmarks returned.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -250,17 +251,14 @@ def joint_gate_batch(
         sem = np.einsum("ij,ij->i", pi, s[det])
     else:
         sem = np.einsum("ij,ij->i", pi, confusion[:, np.argmax(s, axis=1)].T[det])
-    keep = (d2 <= d2_max) & (sem >= semantic_gate)
-    out = []
-    start = 0
-    for c in counts:
-        sl = slice(start, start + c)
-        k = keep[sl]
-        out.append(
-            GateResult(lm[sl][k], d2[sl][k], log_geo[sl][k], sem[sl][k]) if k.any() else empty
-        )
-        start += c
-    return out
+    kept = np.flatnonzero((d2 <= d2_max) & (sem >= semantic_gate))
+    lm, d2, log_geo, sem = lm[kept], d2[kept], log_geo[kept], sem[kept]
+    # ``det`` is sorted: detection i's survivors are one slice (views, not copies)
+    bounds = np.searchsorted(det[kept], np.arange(D + 1)).tolist()
+    return [
+        GateResult(lm[a:b], d2[a:b], log_geo[a:b], sem[a:b]) if b > a else empty
+        for a, b in itertools.pairwise(bounds)
+    ]
 
 
 def euclidean_gate_radius(d2_max: float, max_eig_sigma: float, max_eig_rw: float) -> float:

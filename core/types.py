@@ -255,10 +255,10 @@ class AssociationRecord(NamedTuple):
         return np.array([c.tempered_posterior for c in self.candidates])
 
 
-@dataclass(frozen=True)
-class LandmarkState:
+class LandmarkState(NamedTuple):
     """A semantic Gaussian as the estimator holds it (DESIGN.md §1): world mean ``(3,)``,
-    covariance ``(3, 3)``, Dirichlet pseudo-counts ``(K,)``, soft count ``n``."""
+    covariance ``(3, 3)``, Dirichlet pseudo-counts ``(K,)``, soft count ``n``. A named tuple
+    like :class:`AssociationRecord`: every step snapshots each landmark it changed."""
 
     id: int
     mean: np.ndarray
