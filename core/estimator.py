@@ -93,6 +93,8 @@ class Estimator:
         # accumulated odometry variance (translation, rotation) up to each frame (_drifted_since)
         self._drift_now = (0.0, 0.0)
         self._drift_at: dict[int, tuple[float, float]] = {}
+        self._revisit_ratio = float(config.backend.update_on_revisit)
+        self._det_scales: list[tuple[float, float]] = []  # per detection: |z|^2, trace R
         self._P_prev: np.ndarray | None = None  # predicted covariance of a pending pose
         self._t_start: float | None = None
         self._frame_gates: list[GateResult] = []
@@ -307,14 +309,13 @@ class Estimator:
         update once that exceeds ``update_on_revisit`` times the detection's own variance
         (trace of ``R``): only then does it move the pose by more than the detection's noise.
         Counted in variance, not frames, the rule holds at any frame rate."""
-        ratio = self.config.backend.update_on_revisit
+        ratio = self._revisit_ratio
         if not ratio:
             return False
         t0, r0 = self._drift_at.get(int(self.map.last_seen[j]), self._drift_now)
         t1, r1 = self._drift_now
-        z = det.z
-        drift = (t1 - t0) + float(z @ z) * (r1 - r0)
-        return drift >= ratio * float(det.R[0, 0] + det.R[1, 1] + det.R[2, 2])
+        range2, trace_R = self._det_scales[det.slot]
+        return (t1 - t0) + range2 * (r1 - r0) >= ratio * trace_R
 
     def _update_backend(
         self, frame: int, changed: set[int]
@@ -390,6 +391,8 @@ class Estimator:
             J = R_wb @ J
             Rw = Rw + J @ P @ J.transpose(0, 2, 1)
         Rw_inv = np.linalg.inv(Rw)
+        range2 = np.einsum("ij,ij->i", z, z).tolist()
+        self._det_scales = list(zip(range2, np.trace(R, axis1=1, axis2=2).tolist(), strict=True))
         self._max_range_seen = max(self._max_range_seen, float(np.linalg.norm(z, axis=1).max()))
         return [
             DetectionInput(

@@ -126,30 +126,39 @@ class SpatialIndex:
 
     def query_ball_many(self, centers: np.ndarray, radii: np.ndarray) -> list[np.ndarray]:
         """For each center ``(D, 3)`` the ids of active points that may lie within its radius
-        ``(D,)``: a superset (points at most ``slack`` farther may be included), sorted."""
+        ``(D,)``: a superset (points at most ``slack`` farther may be included), sorted and
+        unique. One pass over all (center, id) pairs: the tree's hits and the pending
+        points' exact tests, deduplicated together (a moved point can be both)."""
         D = len(centers)
         if D == 0:
             return []
-        parts: list[list[np.ndarray]] = [[] for _ in range(D)]
+        radii = np.asarray(radii, dtype=float)
+        dets: list[np.ndarray] = []
+        ids: list[np.ndarray] = []
         if self._tree is not None:
-            hits = self._tree.query_ball_point(centers, np.asarray(radii) + self.slack)
-            for d, h in enumerate(hits):
-                if h:
-                    ids = self._tree_ids[np.asarray(h, dtype=np.int64)]
-                    parts[d].append(ids[self._active[ids]])
+            hits = self._tree.query_ball_point(centers, radii + self.slack)
+            lens = np.fromiter(map(len, hits), dtype=np.int64, count=D)
+            total = int(lens.sum())
+            if total:
+                found = self._tree_ids[
+                    np.fromiter(itertools.chain.from_iterable(hits), dtype=np.int64, count=total)
+                ]
+                act = self._active[found]
+                dets.append(np.repeat(np.arange(D), lens)[act])
+                ids.append(found[act])
         if self._pending:
             pend = np.fromiter(self._pending, dtype=np.int64, count=len(self._pending))
             d2 = np.sum((self._points[pend][None, :, :] - centers[:, None, :]) ** 2, axis=2)
-            near = d2 <= (np.asarray(radii)[:, None] ** 2)
-            for d in np.flatnonzero(near.any(axis=1)):
-                parts[d].append(pend[near[d]])
-        out = []
-        for p in parts:
-            if not p:
-                out.append(np.zeros(0, dtype=np.int64))
-            else:
-                out.append(np.unique(np.concatenate(p)) if len(p) > 1 else np.sort(p[0]))
-        return out
+            d, k = np.nonzero(d2 <= (radii[:, None] ** 2))
+            dets.append(d)
+            ids.append(pend[k])
+        if not dets:
+            return [np.zeros(0, dtype=np.int64)] * D
+        cap = max(int(self._points.shape[0]), 1)
+        pair = np.unique(np.concatenate(dets) * cap + np.concatenate(ids))  # sorted by center
+        out_ids = pair % cap
+        bounds = np.searchsorted(pair // cap, np.arange(D + 1)).tolist()
+        return [out_ids[a:b] for a, b in itertools.pairwise(bounds)]
 
 
 @dataclass(frozen=True)

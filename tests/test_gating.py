@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -136,3 +137,35 @@ def test_query_ball_many_is_a_superset_within_slack() -> None:
         d = np.linalg.norm(pts - c, axis=1)
         assert set(np.flatnonzero(d <= r)) <= set(g.tolist())
         assert np.all(d[g] <= r + 0.2 + 1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_query_ball_many_with_pending_moves_and_removals(seed: int) -> None:
+    """With points moved since the last rebuild (pending, and still in the tree at their
+    old place) and removed ones: per center, sorted unique active ids, every active point
+    within the radius, none that has not moved beyond radius + slack (a moved one may come
+    from its old place in the tree: the exact gate follows)."""
+    rng = np.random.default_rng(seed)
+    idx = SpatialIndex(slack=0.3, min_rebuild=10_000, rebuild_fraction=1.0)
+    pts = rng.uniform(-8, 8, (300, 3))
+    idx.set_many(np.arange(300), pts)
+    idx.rebuild()
+    moved = rng.choice(300, 60, replace=False)
+    pts[moved] += rng.normal(0.0, 1.0, (60, 3))
+    idx.set_many(moved, pts[moved])
+    removed = set(rng.choice(300, 30, replace=False).tolist())
+    for j in removed:
+        idx.remove(j)
+    assert idx._pending and idx._tree is not None
+    centers = rng.uniform(-8, 8, (25, 3))
+    radii = rng.uniform(0.5, 4.0, 25)
+    got = idx.query_ball_many(centers, radii)
+    active = np.array([j not in removed for j in range(300)])
+    for c, r, g in zip(centers, radii, got, strict=True):
+        assert np.array_equal(g, np.unique(g))
+        assert not (set(g.tolist()) & removed)
+        d = np.linalg.norm(pts - c, axis=1)
+        assert set(np.flatnonzero((d <= r) & active).tolist()) <= set(g.tolist())
+        still = np.array([j not in idx._pending for j in g.tolist()], dtype=bool)
+        assert np.all(d[g][still] <= r + 0.3 + 1e-9)
+    assert idx.query_ball_many(np.zeros((0, 3)), np.zeros(0)) == []
