@@ -529,37 +529,16 @@ class LinearizedMixture(NamedTuple):
 _BATCH_MIN = 8  # below this many factors the per-factor path is faster
 
 
-def linearize_many(
-    states: Sequence[MaxMixtureFactor], values: gtsam.Values
-) -> list[LinearizedMixture]:
-    """:meth:`MaxMixtureFactor.linearize` of many factors at one ``values``, the arithmetic
-    vectorised over every component of every factor (the same operations in the same order
-    as the per-factor path, so the same numbers); only the GTSAM factors are built one by
-    one. What :meth:`.Backend.finalize` and each update's pending factors use."""
-    n = len(states)
-    if n < _BATCH_MIN:
-        return [st.linearize(values) for st in states]
-    tab = np.array([row for st in states for row in st._scalars])  # (C, 8): s, W, c
-    return _linearize_table(
-        [len(st._scalars) for st in states],
-        tab[:, 1:7],
-        tab[:, 7],
-        np.array([x for st in states for x in st._extra]),
-        [st._lkeys[int(row[0])] for st in states for row in st._scalars],
-        [st._xkey for st in states],
-        np.array([st._z_tuple for st in states]),
-        [st._decouple for st in states],
-        values,
-    )
-
-
 def linearize_detections(
     factors: Sequence[DetectionFactor], values: gtsam.Values, *, containers: bool = True
 ) -> list[LinearizedMixture]:
-    """:func:`linearize_many` of the states of ``factors`` without building them: the
-    components' whitening and constants come from each detection's factorised covariance,
-    vectorised over all components (the null component's ``R * s**2`` has ``W / s`` and
-    ``0.5 log det`` larger by ``3 log s``). Equal to the per-state path to rounding.
+    """:meth:`MaxMixtureFactor.linearize` of the states of many ``factors`` at one ``values``
+    without building the states, the arithmetic vectorised over every component of every
+    factor; only the GTSAM factors are built one by one. The components' whitening and
+    constants come from each detection's factorised covariance (the null component's
+    ``R * s**2`` has ``W / s`` and ``0.5 log det`` larger by ``3 log s``). Equal to the
+    per-state path to rounding. What each back-end update's pending factors and
+    :meth:`.Backend.finalize` use.
 
     With ``containers=False`` each result's ``factor`` is the bare ``gtsam.JacobianFactor``
     (for a linear solve of its own, :meth:`.Backend.finalize`), not wrapped for iSAM2."""
