@@ -467,7 +467,7 @@ def write_report(
         f"{sum(r.timed_out for r in results)} timed out)",
         "- values: mean ± sample standard deviation over seeds; **bold**: the best value per "
         "column, the oracle excluded (every row that shares it).",
-        "- ATE is of the converged trajectory (iSAM2 iterated after the last frame), "
+        "- ATE is of the converged trajectory (Gauss-Newton iterated after the last frame), "
         "unaligned and SE(3)-aligned ('ATE al.'). Landmark metrics (F1, duplicates) count the "
         "ground-truth landmarks with at least `landmarks.min_observations` true detections in "
         "the sequence (those any strategy can confirm); `results.json` keeps the total as "
