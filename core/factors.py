@@ -78,6 +78,19 @@ def _checked_rows(k: int, landmark: int, covariance: np.ndarray) -> tuple[np.nda
     return R, rows
 
 
+def _checked_measurement(
+    frame: int, z: np.ndarray, num_components: int
+) -> tuple[np.ndarray, tuple[float, ...]]:
+    """``z`` as a float array and a tuple, checked finite and (3,); at least one component."""
+    z = np.asarray(z, dtype=float)
+    z_tuple = tuple(z.tolist()) if z.shape == (3,) else ()
+    if not z_tuple or not all(map(math.isfinite, z_tuple)):
+        raise FactorError(f"frame {frame}: measurement z must be a finite (3,) vector")
+    if not num_components:
+        raise FactorError(f"frame {frame}: a max-mixture factor needs at least one component")
+    return z, z_tuple
+
+
 def _check_component(k: int, comp: MixtureComponent) -> tuple[int, float, np.ndarray]:
     landmark, weight, covariance = comp
     w = float(weight)
@@ -231,12 +244,7 @@ class MaxMixtureFactor:
         components: Sequence[MixtureComponent | tuple[int, float, np.ndarray]],
         decouple_pose: bool = False,
     ) -> None:
-        z = np.asarray(z, dtype=float)
-        z_tuple = tuple(z.tolist()) if z.shape == (3,) else ()
-        if not z_tuple or not all(map(math.isfinite, z_tuple)):
-            raise FactorError(f"frame {frame}: measurement z must be a finite (3,) vector")
-        if not components:
-            raise FactorError(f"frame {frame}: a max-mixture factor needs at least one component")
+        z, z_tuple = _checked_measurement(frame, z, len(components))
         # Components usually share one covariance object (every candidate gets the detection's
         # R): check and factorise each distinct object once.
         # (the entry keeps R itself alive, so its id cannot be reused within this loop)
@@ -461,12 +469,7 @@ class DetectionFactor:
         null_sigma_scale: float,
         decouple_pose: bool = False,
     ) -> None:
-        z = np.asarray(z, dtype=float)
-        z_tuple = tuple(z.tolist()) if z.shape == (3,) else ()
-        if not z_tuple or not all(map(math.isfinite, z_tuple)):
-            raise FactorError(f"frame {frame}: measurement z must be a finite (3,) vector")
-        if not candidates:
-            raise FactorError(f"frame {frame}: a max-mixture factor needs at least one component")
+        z, z_tuple = _checked_measurement(frame, z, len(candidates))
         cands = tuple((int(j), float(w)) for j, w in candidates)
         j0 = cands[0][0]
         Rm, rows = _checked_rows(0, j0, R)
@@ -498,15 +501,12 @@ class DetectionFactor:
         self._state: MaxMixtureFactor | None = None
 
     def components(self) -> list[MixtureComponent]:
-        """The factor's components, as :func:`semantic_components` lists them."""
-        comps = [MixtureComponent(j, w, self.R) for j, w in self.candidates]
-        if self.null_weight is not None:
-            comps.append(
-                MixtureComponent(
-                    self.candidates[0][0], self.null_weight, self.R * self.null_sigma_scale**2
-                )
-            )
-        return comps
+        """The factor's components (:func:`semantic_components`; ``null_weight`` is final)."""
+        if self.null_weight is None:
+            return [MixtureComponent(j, w, self.R) for j, w in self.candidates]
+        return semantic_components(
+            self.candidates, self.R, self.null_weight, self.null_sigma_scale, 0.0
+        )
 
     @property
     def state(self) -> MaxMixtureFactor:

@@ -461,10 +461,9 @@ def calibrate_odometry(
     found again with the corrected odometry, which pairs better). Detections and odometry only:
     no landmark ids, no reference."""
     odometry = np.asarray(odometry, dtype=float)
-    b = np.zeros(4)
-    se = np.zeros(4)
-    noise = None
-    for _ in range(max(1, rounds) if bias else 1):
+
+    def refit(b: np.ndarray) -> tuple[np.ndarray, ReobservationPairs, OdometryCalibration]:
+        """The steps corrected by ``b``, their pairs and the noise model fitted to them."""
         odo = apply_bias(odometry, b)
         pairs = find_pairs(
             odo,
@@ -477,31 +476,22 @@ def calibrate_odometry(
             model=model,
             min_step=min_step,
         )
-        noise = fit_noise_model(pairs, model, min_step, min_pairs)
-        if not bias:
-            break
-        # the bias of the corrected steps, composed with the current one (to first order)
-        db, se = fit_bias(odo, det_frame, det_xy, pairs, noise)
-        b = np.array(
-            [
-                (1 + b[0]) * (1 + db[0]) - 1,
-                b[1] + db[1],
-                (1 + b[2]) * (1 + db[2]) - 1,
-                b[3] * (1 + db[2]) + db[3],
-            ]
-        )
-    if bias:  # the final noise model, of the finally corrected steps
-        pairs = find_pairs(
-            apply_bias(odometry, b),
-            det_frame,
-            det_xy,
-            det_cov,
-            max_frames=max_frames,
-            max_travel=max_travel,
-            radius=radius,
-            model=model,
-            min_step=min_step,
-        )
-        noise = fit_noise_model(pairs, model, min_step, min_pairs)
-    assert noise is not None
+        return odo, pairs, fit_noise_model(pairs, model, min_step, min_pairs)
+
+    b = np.zeros(4)
+    se = np.zeros(4)
+    odo, pairs, noise = refit(b)
+    if bias:
+        for _ in range(max(1, rounds)):
+            # the bias of the corrected steps, composed with the current one (to first order)
+            db, se = fit_bias(odo, det_frame, det_xy, pairs, noise)
+            b = np.array(
+                [
+                    (1 + b[0]) * (1 + db[0]) - 1,
+                    b[1] + db[1],
+                    (1 + b[2]) * (1 + db[2]) - 1,
+                    b[3] * (1 + db[2]) + db[3],
+                ]
+            )
+            odo, pairs, noise = refit(b)  # the last one: the noise of the final steps
     return OdometryModel(bias=b, bias_se=se, noise=noise)

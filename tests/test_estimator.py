@@ -223,7 +223,7 @@ def test_update_is_forced_by_a_revisit_or_many_pending_factors() -> None:
 def _reference_hypotheses(strat, ctx, det, exclude):
     """One detection's hypotheses from the per-detection functions of ``core.crp``
     (DESIGN.md §2.2-§2.5), as the strategy scored them before it was vectorised."""
-    from bpda_slam.core.crp import crp_log_prior, fixed_log_prior, temper
+    from bpda_slam.core.crp import crp_log_prior, fixed_log_prior
 
     g = ctx.gate(det, exclude)
     log_sem = np.log(np.maximum(g.semantic, 1e-300))
@@ -232,16 +232,7 @@ def _reference_hypotheses(strat, ctx, det, exclude):
     else:
         log_prior = fixed_log_prior(len(g.indices), strat.fixed_null_weight)
     log_lik = np.concatenate((g.log_geometric + log_sem, (ctx.log_new_likelihood,)))
-    t = temper(
-        log_prior,
-        log_lik,
-        enabled=strat.tempering,
-        entropy_threshold=strat.ambiguity_entropy,
-        ratio_threshold=strat.ambiguity_ratio,
-        alpha_start=strat.tempering_alpha,
-        alpha_max=strat.tempering_alpha_max,
-        alpha_step=strat.alpha_step,
-    )
+    t = strat._temper(log_prior, log_lik)  # core.crp.temper with the strategy's settings
     return g, log_sem, log_prior, log_lik, t
 
 

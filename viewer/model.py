@@ -199,6 +199,14 @@ def _ids(values: Sequence[int | None]) -> tuple[np.ndarray, np.ndarray]:
     return ids, none
 
 
+def _optional_ids(packed: Mapping[str, np.ndarray], name: str) -> list[int | None]:
+    """The ids that :func:`_ids` packed as ``packed[name]`` and ``packed[name + "_none"]``."""
+    return [
+        None if none else j
+        for j, none in zip(packed[name].tolist(), packed[name + "_none"].tolist(), strict=True)
+    ]
+
+
 def pack_deltas(deltas: Sequence[StepDelta]) -> dict[str, np.ndarray]:
     """A batch of :class:`StepDelta` as a few flat arrays (what a re-run worker sends).
 
@@ -288,24 +296,18 @@ def unpack_deltas(packed: Mapping[str, np.ndarray]) -> list[StepDelta]:
             strict=True,
         )
     ]
-    cand_lm = [
-        None if none else j
-        for j, none in zip(
-            packed["cand_landmark"].tolist(), packed["cand_landmark_none"].tolist(), strict=True
-        )
-    ]
     cands = [
         Candidate(lm, *vals)
-        for lm, vals in zip(cand_lm, packed["cand_values"].tolist(), strict=True)
+        for lm, vals in zip(
+            _optional_ids(packed, "cand_landmark"), packed["cand_values"].tolist(), strict=True
+        )
     ]
     recs = []
     c0 = 0
-    for (frame, index, code, n_cand), lm, lm_none, gt, gt_none, flags, fl, pos in zip(
+    for (frame, index, code, n_cand), lm, gt, flags, fl, pos in zip(
         packed["rec_int"].tolist(),
-        packed["rec_landmark"].tolist(),
-        packed["rec_landmark_none"].tolist(),
-        packed["rec_gt"].tolist(),
-        packed["rec_gt_none"].tolist(),
+        _optional_ids(packed, "rec_landmark"),
+        _optional_ids(packed, "rec_gt"),
         packed["rec_flags"].tolist(),
         packed["rec_float"].tolist(),
         packed["rec_position"],
@@ -316,14 +318,14 @@ def unpack_deltas(packed: Mapping[str, np.ndarray]) -> list[StepDelta]:
                 frame=frame,
                 index=index,
                 decision=_DECISIONS[code],
-                landmark=None if lm_none else lm,
+                landmark=lm,
                 candidates=tuple(cands[c0 : c0 + n_cand]),
                 entropy=fl[0],
                 ambiguous=flags[0],
                 tempered=flags[1],
                 alpha_t=fl[1],
                 position_world=pos,
-                gt_landmark=None if gt_none else gt,
+                gt_landmark=gt,
                 has_gt=flags[2],
             )
         )
