@@ -46,6 +46,14 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _stop_on_sigterm() -> None:
+    """SIGTERM (``kill``, ``docker stop``) stops a server like Ctrl+C does: the viewer and
+    the service then close their worker processes instead of leaving them behind."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+
+
 def print_metrics(metrics: dict, title: str) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -353,10 +361,19 @@ def view_cmd(
     port: Annotated[int, typer.Option(help="port (the next free one if taken)")] = 8080,
 ) -> None:
     """Open a run log in the browser viewer (prints the URL)."""
+    from bpda_slam.viewer.server import server_url, start_server
+
+    if not log.is_file():
+        _fail(f"{log}: cannot open: {'is a directory' if log.is_dir() else 'no such file'}")
+    _stop_on_sigterm()
+    # The server (viser only) starts before the estimator's modules are imported and the log
+    # is indexed: a browser opening the URL loads the client meanwhile (docs/viewer.md).
+    server = start_server(host, port, f"bpda-slam · {log.name}")
+    typer.echo(f"bpda-slam viewer ({log}): {server_url(server)}  (Ctrl+C to stop)")
     from bpda_slam.viewer.app import serve_log
 
     try:
-        serve_log(log, host=host, port=port)
+        serve_log(log, server=server)
     except ValueError as exc:
         _fail(str(exc))
 
@@ -381,6 +398,7 @@ def demo_cmd(
         return
     from bpda_slam.viewer.app import serve_demo
 
+    _stop_on_sigterm()
     handle = serve_demo(dataset, host=host, port=port, block=False)
     try:
         handle.wait_finished()

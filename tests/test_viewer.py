@@ -646,3 +646,111 @@ def test_serve_log_rejects_a_file_that_is_not_a_log(tmp_path: Path) -> None:
     bad.write_bytes(b"not mcap")
     with pytest.raises(ValueError):
         serve_log(bad, port=0, block=False, announce=False)
+
+
+# ----------------------------------------------------------------------------- start-up
+
+
+def test_a_browser_that_connects_before_the_log_is_open_gets_its_session(
+    run: dict[str, Any],
+) -> None:
+    """``bpda-slam view`` starts the server before it opens the log (docs/viewer.md): a
+    browser already connected sees the "opening" notice, then its own session."""
+    from bpda_slam.viewer.server import start_server
+
+    server = start_server("127.0.0.1", 0, "bpda-slam · test")
+    handle = None
+    try:
+        with ProtocolClient(int(server.get_port())) as c:
+            c.wait_for(lambda: c.messages)  # connected and served before any log is open
+            handle = serve_log(
+                run["path"], block=False, announce=False, prewarm=False, server=server
+            )
+            s = _session(handle)
+            notice = [m for m in c.messages if "bpda-opening" in str(m.get("props", ""))]
+            assert notice, "the browser saw no notice while the log was opening"
+            c.html_containing("<b>frame ", timeout=20)
+            assert not s.errors
+    finally:
+        if handle is not None:
+            handle.stop()
+        else:
+            server.stop()
+
+
+def test_a_log_that_fails_to_open_stops_the_server_it_started(tmp_path: Path) -> None:
+    from bpda_slam.viewer.server import start_server
+
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not mcap")
+    server = start_server("127.0.0.1", 0, "t")
+    port = int(server.get_port())
+    with pytest.raises(ValueError):
+        serve_log(bad, block=False, announce=False, server=server)
+    import socket
+
+    with socket.socket() as sock:
+        assert sock.connect_ex(("127.0.0.1", port)) != 0, "the server still accepts connections"
+
+
+def test_meshes_are_closed_outward_and_on_the_unit_sphere() -> None:
+    """The landmark sphere and detection cube (built without trimesh, viewer/scene.py)."""
+    from bpda_slam.viewer.scene import _cube, _icosphere
+
+    for (v, f), vertices, faces in ((_icosphere(2), 162, 320), (_cube(), 8, 12)):
+        assert v.shape == (vertices, 3) and f.shape == (faces, 3)
+        edges = {}
+        for a, b, c in f.tolist():
+            for e in ((a, b), (b, c), (c, a)):
+                assert e not in edges, "an edge is used twice in the same direction"
+                edges[e] = True
+        assert all((b, a) in edges for a, b in edges), "not closed"
+        assert len(v) - len(edges) // 2 + len(f) == 2  # Euler characteristic of a sphere
+        tri = v.astype(float)[f]
+        volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6
+        assert volume > 0, "faces point inwards"
+    v, f = _icosphere(2)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(_cube()[0].max(axis=0) - _cube()[0].min(axis=0), 1.0)
+
+
+def test_an_orphaned_rerun_worker_exits(run: dict[str, Any], tmp_path: Path) -> None:
+    """A viewer killed outright (SIGKILL: no clean-up runs) does not leave its re-run worker
+    behind: the worker notices its parent is gone."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import sys, time\n"
+        "from bpda_slam.viewer.model import LogRun\n"
+        "from bpda_slam.viewer.rerun import RerunService\n"
+        "m = LogRun(sys.argv[1])\n"
+        "svc = RerunService(sys.argv[1], m, m.inputs, prewarm=True)\n"
+        "print(svc._workers[0].process.pid, flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(run["path"])], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        worker = int(proc.stdout.readline())  # type: ignore[union-attr]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        end = time.monotonic() + 30
+        while time.monotonic() < end:
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                return
+            with open(f"/proc/{worker}/stat") as fh:  # a zombie has exited
+                if fh.read().split(") ")[-1].startswith("Z"):
+                    return
+            time.sleep(0.2)
+        os.kill(worker, signal.SIGKILL)
+        pytest.fail("the re-run worker outlived its killed parent by 30 s")
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -70,6 +70,7 @@ from .scene import (
     legend_html,
     nearest_to_ray,
 )
+from .server import server_url, show_notice, start_server
 from .timeline import SPEEDS, PlayClock, RenderWorker, next_event, slider_marks
 
 DEFAULT_HOST = "127.0.0.1"
@@ -83,6 +84,11 @@ PICK_RADIUS = 0.75 * DETECTION_SIZE
 """Metres: a landmark click within this distance of a detection selects the detection."""
 MAX_LIST = 400
 """At most this many entries in the list of ambiguous decisions."""
+PREWARM_AFTER_FIRST_FRAME_S = 3.0
+"""The re-run worker starts this long after a browser's first frame is drawn on the server
+(the browser is still working through the first messages then)."""
+PREWARM_IDLE_S = 15.0
+"""... or this long after the server starts when no browser has drawn a frame by then."""
 
 
 # ----------------------------------------------------------------------------- session
@@ -122,7 +128,6 @@ class ClientSession:
             on_detection_click=self._on_detection_click,
             on_landmark_click=self._on_landmark_click,
         )
-        self.layers.set_ground_truth(inputs.ground_truth_positions(), inputs.ground_truth_landmarks)
         self._build_gui()
         self._set_camera()
         self.worker = RenderWorker(
@@ -135,7 +140,8 @@ class ClientSession:
         n = model.num_frames()
         start = (n - 1 if n else 0) if (model.finished or self.follow) else 0
         self._goto(start)
-        self.worker.post(lambda: self._refresh_slow(force=True))
+        # The ground truth, slider marks, lists and plots follow the first frame
+        # (:meth:`_after_first_frame`): the browser shows the frame before it works through them.
 
     # -- GUI ---------------------------------------------------------------------------
 
@@ -483,6 +489,16 @@ class ClientSession:
         self.render_ms.append(1e3 * (time.perf_counter() - t0))
         if self._first_draw_at is None:
             self._first_draw_at = time.monotonic()
+            self.worker.post(self._after_first_frame)
+            self.app.first_frame_drawn()
+
+    def _after_first_frame(self) -> None:
+        """What the first frame does not need: the ground-truth layer (its trajectory and
+        landmark boxes cost the software-rendered browser about as much as the frame),
+        then the slider marks, the ambiguous list, the status and the re-run panel."""
+        inputs = self.variant.model.inputs
+        self.layers.set_ground_truth(inputs.ground_truth_positions(), inputs.ground_truth_landmarks)
+        self._refresh_slow(force=True)
 
     def _draw_ghost(self, frame: int) -> None:
         g = self.ghost
@@ -813,15 +829,12 @@ class ViewerApp:
         title: str | None = None,
         max_workers: int = 2,
         prewarm: bool = True,
+        server: Any = None,
     ) -> None:
-        import viser
-
         self.model = model
         self.rerun: RerunService | None = None
         if source is not None:
-            self.rerun = RerunService(
-                source, model, model.inputs, max_workers=max_workers, prewarm=prewarm
-            )
+            self.rerun = RerunService(source, model, model.inputs, max_workers=max_workers)
             self.base_variant = self.rerun.base
         else:
             cfg = resolve_config(model.config) if model.config else Config().resolved()
@@ -829,14 +842,46 @@ class ViewerApp:
                 config_key(cfg), cfg, model, "finished" if model.finished else "running"
             )
             self.base_variant.pinned = True
-        self.server = viser.ViserServer(
-            host=host, port=port, label=title or f"bpda-slam · {model.label}", verbose=False
-        )
+        label = title or f"bpda-slam · {model.label}"
+        if server is None:
+            server = start_server(host, port, label)
+        else:
+            server.gui.set_panel_label(label)
+        self.server = server
         self.sessions: dict[int, ClientSession] = {}
         self._lock = threading.Lock()
         self._stopped = threading.Event()
-        self.server.on_client_connect(self._connect)
+        self._prewarm: threading.Timer | None = None
+        self._prewarm_due = float("inf")
+        if prewarm and self.rerun is not None:
+            self._schedule_prewarm(PREWARM_IDLE_S)
         self.server.on_client_disconnect(self._disconnect)
+        self.server.on_client_connect(self._connect)  # also runs for clients already here
+
+    def _schedule_prewarm(self, delay: float) -> None:
+        """Start the re-run worker ``delay`` seconds from now (the earliest request wins).
+
+        The worker (a process that imports the estimator and loads the inputs) competes with
+        the browser for the CPU; started at once it cost about 1 s of the first frame on two
+        cores (docs/viewer.md). So it starts :data:`PREWARM_AFTER_FIRST_FRAME_S` after the
+        first frame is drawn, or :data:`PREWARM_IDLE_S` after the server starts when no
+        browser comes; a toggle before then starts a worker itself."""
+        if self.rerun is None or self._stopped.is_set():
+            return
+        due = time.monotonic() + delay
+        with self._lock:
+            if self._prewarm is not None:
+                if self._prewarm_due <= due:
+                    return
+                self._prewarm.cancel()
+            t = threading.Timer(delay, self.rerun.prewarm)
+            t.daemon = True
+            self._prewarm, self._prewarm_due = t, due
+        t.start()
+
+    def first_frame_drawn(self) -> None:
+        """A session drew its first frame (the prewarm may go ahead shortly)."""
+        self._schedule_prewarm(PREWARM_AFTER_FIRST_FRAME_S)
 
     @property
     def host(self) -> str:
@@ -848,8 +893,7 @@ class ViewerApp:
 
     @property
     def url(self) -> str:
-        host = self.host
-        return f"http://{'127.0.0.1' if host in ('', '0.0.0.0') else host}:{self.port}"
+        return server_url(self.server)
 
     def acquire(self, config: dict[str, Any] | None) -> Variant:
         """The variant for ``config`` (``None``: the base run)."""
@@ -897,6 +941,8 @@ class ViewerApp:
             self.sessions.clear()
         for s in sessions:
             s.close()
+        if self._prewarm is not None:
+            self._prewarm.cancel()
         if self.rerun is not None:
             self.rerun.close()
         self.server.stop()
@@ -985,14 +1031,27 @@ def serve_log(
     *,
     announce: bool = True,
     prewarm: bool = True,
+    server: Any = None,
 ) -> ViewerHandle:
     """Open the run log ``path`` in the viewer (``bpda-slam view LOG.mcap``). Raises
-    ``RunLogError`` (a ``ValueError``) for a file that is not a run log."""
-    model = LogRun(path)
-    app = ViewerApp(model, source=str(path), host=host, port=port, prewarm=prewarm)
+    ``RunLogError`` (a ``ValueError``) for a file that is not a run log.
+
+    The server starts first (or is ``server``, from :func:`.server.start_server`) and the URL
+    is announced before the log is opened: a browser loads the client while the log is
+    indexed (docs/viewer.md, "Performance"). A log that fails to open stops the server."""
+    if server is None:
+        server = start_server(host, port, f"bpda-slam · {Path(path).name}")
+        if announce:
+            print(f"bpda-slam viewer ({path}): {server_url(server)}  (Ctrl+C to stop)", flush=True)
+    notice = show_notice(server, f"opening {Path(path).name}…")
+    try:
+        model = LogRun(path)
+    except BaseException:
+        server.stop()
+        raise
+    notice.remove()
+    app = ViewerApp(model, source=str(path), prewarm=prewarm, server=server)
     handle = ViewerHandle(app)
-    if announce:
-        _announce(handle, str(path))
     if block:
         handle.wait()
     return handle

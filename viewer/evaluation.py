@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 
 from bpda_slam.core.config import Config, load_config
-from bpda_slam.core.metrics import evaluate, evaluate_run, landmark_arrays
 from bpda_slam.core.types import Dataset, Decision, RunSummary
 
 TABLE_ROWS: tuple[tuple[str, str, int], ...] = (
@@ -35,6 +34,8 @@ DecisionRow = tuple[int, int, int | None, Decision, int | None, bool]
 
 def compute_run_metrics(dataset: Dataset, summary: RunSummary, config: Config) -> dict[str, Any]:
     """DESIGN.md §5 metrics of a finished run (``bpda_slam.core.metrics.evaluate_run``)."""
+    from bpda_slam.core.metrics import evaluate_run  # scipy: imported when a run finishes
+
     return evaluate_run(dataset, summary, config.metrics.match_radius)
 
 
@@ -78,6 +79,8 @@ def metrics_from_log(
     runtime = summary.get("runtime_s") if isinstance(summary, dict) else None
     if not isinstance(runtime, int | float) or not np.isfinite(runtime):
         runtime = float(np.nansum(fe) + np.nansum(be)) / 1e3
+    from bpda_slam.core.metrics import evaluate, landmark_arrays
+
     cfg = load_config(dict(config)) if config else Config()
     return evaluate(
         est_T=conv.trajectory,

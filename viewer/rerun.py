@@ -14,8 +14,9 @@ configuration; :class:`RerunService` gives the :class:`Variant` for it:
   :meth:`~RerunService.release` it when they switch: a job nobody is waiting for any more is
   cancelled (the worker checks between frames, and is killed if it does not stop).
 
-One worker is started (and loads the inputs) as soon as the service exists, so the first
-toggle does not pay for the process start and the imports.
+:meth:`RerunService.prewarm` starts one worker that loads the inputs, so the first toggle
+does not pay for the process start and the imports (the viewer calls it once the first frame
+is drawn).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import hashlib
 import itertools
 import json
 import multiprocessing as mp
+import os
 import queue
 import threading
 import time
@@ -51,6 +53,8 @@ BATCH_SECONDS = 0.1
 """A worker sends its steps at least this often (and at most this late)."""
 CANCEL_GRACE_SECONDS = 5.0
 """A worker that has not stopped this long after a cancel is killed (and replaced)."""
+PARENT_POLL_SECONDS = 1.0
+"""An idle worker checks this often whether the viewer that started it still exists."""
 DEFAULT_MAX_WORKERS = 2
 DEFAULT_MAX_CACHED = 8
 
@@ -206,9 +210,19 @@ def worker_main(jobs: Any, results: Any, cancel: Any, worker_id: int) -> None:
     from .evaluation import compute_run_metrics
 
     cache: dict[str, Any] = {}
+    parent = os.getppid()
+
+    def orphaned() -> bool:  # the viewer was killed (SIGKILL, or a SIGTERM not handled)
+        return os.getppid() != parent
+
     results.put(("ready", -worker_id, None))
     while True:
-        job = jobs.get()
+        try:
+            job = jobs.get(timeout=PARENT_POLL_SECONDS)
+        except queue.Empty:
+            if orphaned():
+                return
+            continue
         if job is None:
             return
         job_id, source, config = job
@@ -226,12 +240,14 @@ def worker_main(jobs: Any, results: Any, cancel: Any, worker_id: int) -> None:
                 ds,
                 Estimator(cfg, ds.class_names, ds.sensor),
                 [sink],
-                should_stop=lambda jid=job_id: cancel.value == jid,
+                should_stop=lambda jid=job_id: cancel.value == jid or orphaned(),
             )
             sink.flush()
             metrics = compute_run_metrics(ds, summary, cfg)
             results.put(("done", job_id, json.loads(json.dumps(metrics, default=_jsonable))))
         except PipelineCancelled:
+            if orphaned():
+                return
             results.put(("cancelled", job_id, None))
         except Exception as exc:
             results.put(("error", job_id, f"{type(exc).__name__}: {exc}"))
@@ -293,7 +309,7 @@ class RerunService:
         *,
         max_workers: int = DEFAULT_MAX_WORKERS,
         max_cached: int = DEFAULT_MAX_CACHED,
-        prewarm: bool = True,
+        prewarm: bool = False,
     ) -> None:
         self.source = str(source)
         self.inputs = inputs
@@ -321,9 +337,7 @@ class RerunService:
         self._reader = threading.Thread(target=self._read, name="bpda-rerun-reader", daemon=True)
         self._reader.start()
         if prewarm:
-            with self._lock:
-                w = self._spawn()
-                w.jobs.put((0, self.source, None))
+            self.prewarm()
 
     # -- public ------------------------------------------------------------------------
 
@@ -356,6 +370,15 @@ class RerunService:
             variant.subscribers = max(0, variant.subscribers - 1)
             if variant.subscribers == 0 and not variant.done and not variant.pinned:
                 self._cancel(variant)
+
+    def prewarm(self) -> None:
+        """Start one worker and have it load the inputs, so that the first toggle does not
+        pay for the process start and the imports (nothing when a worker exists already)."""
+        with self._lock:
+            if self._closed or self._workers:
+                return
+            w = self._spawn()
+            w.jobs.put((0, self.source, None))
 
     def variants(self) -> list[Variant]:
         with self._lock:

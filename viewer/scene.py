@@ -218,17 +218,61 @@ def ellipsoids(covs: np.ndarray, sigma: float = SIGMA) -> tuple[np.ndarray, np.n
 
 
 def _icosphere(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
+    """Unit icosphere ``(vertices (V, 3) float32, faces (F, 3) uint32)``, faces
+    counter-clockwise seen from outside: an icosahedron whose triangles are split in four
+    ``subdivisions`` times, the new vertices pushed onto the sphere. (Built here rather than
+    with trimesh, whose import with scipy's costs ~0.6 s of the viewer's start.)"""
+    g = (1.0 + 5.0**0.5) / 2.0
+    v = [
+        (-1, g, 0), (1, g, 0), (-1, -g, 0), (1, -g, 0),
+        (0, -1, g), (0, 1, g), (0, -1, -g), (0, 1, -g),
+        (g, 0, -1), (g, 0, 1), (-g, 0, -1), (-g, 0, 1),
+    ]  # fmt: skip
+    faces = [
+        (0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11),
+        (1, 5, 9), (5, 11, 4), (11, 10, 2), (10, 7, 6), (7, 1, 8),
+        (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9),
+        (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1),
+    ]  # fmt: skip
+    verts = [np.asarray(p, dtype=float) / np.linalg.norm(p) for p in v]
 
-    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
-    return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.uint32)
+    def middle(mid: dict[tuple[int, int], int], a: int, b: int) -> int:
+        key = (min(a, b), max(a, b))
+        if key not in mid:
+            m = verts[a] + verts[b]
+            verts.append(m / np.linalg.norm(m))
+            mid[key] = len(verts) - 1
+        return mid[key]
+
+    for _ in range(subdivisions):
+        mid: dict[tuple[int, int], int] = {}
+        split = []
+        for a, b, c in faces:
+            ab, bc, ca = middle(mid, a, b), middle(mid, b, c), middle(mid, c, a)
+            split += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        faces = split
+    return np.asarray(verts, dtype=np.float32), np.asarray(faces, dtype=np.uint32)
 
 
 def _cube() -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
-    m = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
-    return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.uint32)
+    """Unit cube centred at the origin ``(vertices (8, 3), faces (12, 3))``, faces
+    counter-clockwise seen from outside."""
+    verts = np.array(
+        [[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)],
+        dtype=np.float32,
+    )  # vertex index = 4*ix + 2*iy + iz
+    faces = np.array(
+        [
+            (0, 1, 3), (0, 3, 2),  # x = -0.5
+            (4, 6, 7), (4, 7, 5),  # x = +0.5
+            (0, 4, 5), (0, 5, 1),  # y = -0.5
+            (2, 3, 7), (2, 7, 6),  # y = +0.5
+            (0, 2, 6), (0, 6, 4),  # z = -0.5
+            (1, 5, 7), (1, 7, 3),  # z = +0.5
+        ],
+        dtype=np.uint32,
+    )  # fmt: skip
+    return verts, faces
 
 
 SPHERE = _icosphere(2)
