@@ -109,6 +109,7 @@ def viewer(run: dict[str, Any]) -> ViewerHandle:
 
 def _session(handle: ViewerHandle, n: int = 1) -> Any:
     s = handle.app.wait_for_clients(n)[-1]
+    assert s.ready.wait(30), "the session did not finish building"
     assert s.worker.idle(30)
     return s
 

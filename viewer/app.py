@@ -84,7 +84,9 @@ PICK_RADIUS = 0.75 * DETECTION_SIZE
 """Metres: a landmark click within this distance of a detection selects the detection."""
 MAX_LIST = 400
 """At most this many entries in the list of ambiguous decisions."""
-PREWARM_AFTER_FIRST_FRAME_S = 3.0
+AFTER_FIRST_FRAME_S = 3.0
+"""A session builds what the first frame does not need this long after drawing it."""
+PREWARM_AFTER_FIRST_FRAME_S = 5.0
 """The re-run worker starts this long after a browser's first frame is drawn on the server
 (the browser is still working through the first messages then)."""
 PREWARM_IDLE_S = 15.0
@@ -117,6 +119,9 @@ class ClientSession:
         self._closed = False
         self._plots_due = False
         self._first_draw_at: float | None = None
+        self._tabs_built = False
+        self.ready = threading.Event()
+        """Set once everything is built (the first frame, then :meth:`_after_first_frame`)."""
         model = self.variant.model
         self.follow = not model.finished
         inputs = model.inputs
@@ -146,6 +151,8 @@ class ClientSession:
     # -- GUI ---------------------------------------------------------------------------
 
     def _build_gui(self) -> None:
+        # No icons: viser reads each from a 21,000-entry zip archive on first use, which cost
+        # about 0.9 s of the first browser's session for five icons.
         gui = self.client.gui
         gui.configure_theme(control_width="large", show_share_button=False)
         try:
@@ -165,7 +172,7 @@ class ClientSession:
             marks=slider_marks(total, []),
             hint="Scrub through the run; marks show frames with ambiguous decisions",
         )
-        self.play = gui.add_button("Play", icon="player-play", hint="Play / pause")
+        self.play = gui.add_button("Play", hint="Play / pause")
         self.speed = gui.add_dropdown("Speed (frames/s)", SPEEDS, initial_value="10")
         self.step = gui.add_button_group("Step", ("−10", "−1", "+1", "+10"))
         self.jump = gui.add_button_group(
@@ -180,7 +187,7 @@ class ClientSession:
         self.readout = gui.add_html("")
         self.legend = gui.add_html(legend_html(model.class_names))
         tabs = gui.add_tab_group()
-        with tabs.add_tab("Inspect", icon="search"):
+        with tabs.add_tab("Inspect"):
             self.det_list = gui.add_dropdown(
                 "Detection", (NONE_OPTION,), hint="This frame's detections"
             )
@@ -190,9 +197,25 @@ class ClientSession:
             )
             self.assoc_html = gui.add_html(EMPTY_ASSOCIATION)
             self.landmark_html = gui.add_html(EMPTY_LANDMARK)
+        self.tabs = tabs
+        self.slider.on_update(self._on_slider)
+        self.play.on_click(lambda _: self.worker.post(self._toggle_play))
+        self.speed.on_update(lambda e: self.worker.post(self._set_speed))
+        self.step.on_click(lambda e: self._post_value(self._step, e.target.value))
+        self.jump.on_click(lambda e: self._post_value(self._jump, e.target.value))
+        self.follow_box.on_update(self._on_follow)
+        self.det_list.on_update(self._on_detection_list)
+        self.amb_list.on_update(self._on_ambiguous_list)
+        self.amb_sort.on_click(lambda e: self.worker.post(lambda: self._refresh_ambiguous(True)))
+
+    def _build_more_tabs(self) -> None:
+        """The Re-run, Plots and Layers tabs: built after the first frame (each GUI element
+        costs the software-rendered browser time before it shows the frame)."""
+        gui = self.client.gui
+        tabs = self.tabs
         t = self.variant.toggles
         enabled = self.app.rerun is not None
-        with tabs.add_tab("Re-run", icon="refresh"):
+        with tabs.add_tab("Re-run"):
             gui.add_html(
                 '<div style="font-size:0.82em">Changing a setting re-runs the estimator on '
                 "this run's inputs in a worker process and streams the new run in; the "
@@ -219,9 +242,9 @@ class ClientSession:
             self.progress = gui.add_progress_bar(100.0, animated=False)
             self.rerun_html = gui.add_html("")
             self.metrics_html = gui.add_html("")
-        plots_tab = tabs.add_tab("Plots", icon="chart-line")
+        plots_tab = tabs.add_tab("Plots")
         self.plots = Plots(gui, plots_tab)
-        with tabs.add_tab("Layers", icon="stack-2"):
+        with tabs.add_tab("Layers"):
             f = self.layers.flags
             self.layer_boxes = {
                 "ground_truth": gui.add_checkbox("Ground truth", f.ground_truth),
@@ -231,20 +254,11 @@ class ClientSession:
                 "detections": gui.add_checkbox("Detections and rays", f.detections),
                 "ghost": gui.add_checkbox("Previous run (ghost)", f.ghost),
             }
-
-        self.slider.on_update(self._on_slider)
-        self.play.on_click(lambda _: self.worker.post(self._toggle_play))
-        self.speed.on_update(lambda e: self.worker.post(self._set_speed))
-        self.step.on_click(lambda e: self._post_value(self._step, e.target.value))
-        self.jump.on_click(lambda e: self._post_value(self._jump, e.target.value))
-        self.follow_box.on_update(self._on_follow)
-        self.det_list.on_update(self._on_detection_list)
-        self.amb_list.on_update(self._on_ambiguous_list)
-        self.amb_sort.on_click(lambda e: self.worker.post(lambda: self._refresh_ambiguous(True)))
         for box in (self.tempering, self.backend_mode, self.strategy, self.alpha):
             box.on_update(self._on_toggle)
         for box in self.layer_boxes.values():
             box.on_update(lambda e: self.worker.post(self._apply_layers))
+        self._tabs_built = True
 
     def _post_value(self, fn: Callable[[str], None], value: str) -> None:
         self.worker.post(lambda: fn(value))
@@ -344,7 +358,6 @@ class ClientSession:
         if self.clock.playing:
             self.clock.stop()
             self.play.label = "Play"
-            self.play.icon = "player-play"
             return
         model = self.variant.model
         if self._frame() >= model.total_frames - 1:
@@ -352,7 +365,6 @@ class ClientSession:
         self._set_follow(False)
         self.clock.start()
         self.play.label = "Pause"
-        self.play.icon = "player-pause"
 
     def _set_speed(self) -> None:
         self.clock.fps = float(self.speed.value)
@@ -477,28 +489,38 @@ class ClientSession:
         model = self.variant.model
         if model.num_frames() == 0:
             self.readout.content = self._readout(None, note="waiting for the first frame…")
-            return
-        view = model.frame_view(frame)
-        with self.client.atomic():
-            self.layers.draw(view)
-            self._draw_ghost(frame)
-            self.last_view = view
-            self._update_detection_list(view)
-            self._update_selection()
-            self.readout.content = self._readout(view)
-        self.render_ms.append(1e3 * (time.perf_counter() - t0))
+        else:
+            view = model.frame_view(frame)
+            with self.client.atomic():
+                self.layers.draw(view)
+                self._draw_ghost(frame)
+                self.last_view = view
+                self._update_detection_list(view)
+                self._update_selection()
+                self.readout.content = self._readout(view)
+            self.render_ms.append(1e3 * (time.perf_counter() - t0))
         if self._first_draw_at is None:
             self._first_draw_at = time.monotonic()
-            self.worker.post(self._after_first_frame)
+            timer = threading.Timer(
+                AFTER_FIRST_FRAME_S, lambda: self.worker.post(self._after_first_frame)
+            )
+            timer.daemon = True
+            timer.start()
             self.app.first_frame_drawn()
 
     def _after_first_frame(self) -> None:
-        """What the first frame does not need: the ground-truth layer (its trajectory and
-        landmark boxes cost the software-rendered browser about as much as the frame),
-        then the slider marks, the ambiguous list, the status and the re-run panel."""
+        """What the first frame does not need, :data:`AFTER_FIRST_FRAME_S` after it (the
+        browser shows the frame before it works through these): the Re-run, Plots and
+        Layers tabs, the ground-truth layer (its trajectory and landmark boxes cost the
+        software-rendered browser about as much as the frame), the slider marks, the
+        ambiguous list, the status and the re-run panel."""
+        if self._closed:
+            return
+        self._build_more_tabs()
         inputs = self.variant.model.inputs
         self.layers.set_ground_truth(inputs.ground_truth_positions(), inputs.ground_truth_landmarks)
         self._refresh_slow(force=True)
+        self.ready.set()
 
     def _draw_ghost(self, frame: int) -> None:
         g = self.ghost
@@ -654,6 +676,8 @@ class ClientSession:
 
     def _refresh_slow(self, force: bool = False) -> None:
         """Status, slider marks, the ambiguous list, plots and the re-run panel."""
+        if not self._tabs_built:
+            return
         self._last_slow = time.monotonic()
         model = self.variant.model
         self.status_html.content = self._status_text()

@@ -480,7 +480,11 @@ class _Batched:
 
 
 class _Lines:
-    """A line-segment layer whose segment count may change between updates."""
+    """A line-segment layer whose segment count may change between updates.
+
+    Every line of the viewer is ``thickness`` pixels wide (``units="screen"``): lines in
+    world units are a second shader program, which a software-rendered browser compiles
+    before it shows the first frame."""
 
     def __init__(self, scene: Any, name: str, thickness: float, units: str = "screen") -> None:
         self.scene = scene
@@ -552,7 +556,7 @@ class SceneLayers:
         scene.set_up_direction("+z")
         scene.configure_default_lights(True, cast_shadow=False)
         self._grid: Any = None
-        self._traj = _Lines(scene, "/estimate/trajectory", 0.06, "world")
+        self._traj = _Lines(scene, "/estimate/trajectory", 3.0)
         self._pose = scene.add_frame(
             "/estimate/pose", axes_length=0.7, axes_radius=0.04, origin_radius=0.09
         )
@@ -565,11 +569,11 @@ class SceneLayers:
                 thickness_units="screen",
             )
         self._landmarks = _Batched(scene, "/estimate/landmarks", SPHERE, on_click=on_landmark_click)
-        self._rays = _Lines(scene, "/detections/rays", 0.025, "world")
+        self._rays = _Lines(scene, "/detections/rays", 1.5)
         self._dets = _Batched(scene, "/detections/markers", CUBE, on_click=on_detection_click)
         self._fps = _Lines(scene, "/detections/false_positives", 2.5)
         self._gt_pose: Any = None
-        self._ghost_traj = _Lines(scene, "/ghost/trajectory", 0.05, "world")
+        self._ghost_traj = _Lines(scene, "/ghost/trajectory", 2.5)
         self._ghost_lms = _Lines(scene, "/ghost/landmarks", 1.2)
         self._ghost_pose: Any = None
         self._sel_nodes: list[Any] = []
@@ -615,7 +619,8 @@ class SceneLayers:
                     "/ground_truth/trajectory",
                     _segments(positions, 100_000),
                     GT_COLOR,
-                    thickness=0.03,
+                    thickness=2.0,
+                    thickness_units="screen",
                 )
             )
             self._gt_pose = self.scene.add_frame(
