@@ -86,11 +86,6 @@ MAX_LIST = 400
 """At most this many entries in the list of ambiguous decisions."""
 AFTER_FIRST_FRAME_S = 3.0
 """A session builds what the first frame does not need this long after drawing it."""
-PREWARM_AFTER_FIRST_FRAME_S = 5.0
-"""The re-run worker starts this long after a browser's first frame is drawn on the server
-(the browser is still working through the first messages then)."""
-PREWARM_IDLE_S = 15.0
-"""... or this long after the server starts when no browser has drawn a frame by then."""
 
 
 # ----------------------------------------------------------------------------- session
@@ -506,7 +501,6 @@ class ClientSession:
             )
             timer.daemon = True
             timer.start()
-            self.app.first_frame_drawn()
 
     def _after_first_frame(self) -> None:
         """What the first frame does not need, :data:`AFTER_FIRST_FRAME_S` after it (the
@@ -858,7 +852,9 @@ class ViewerApp:
         self.model = model
         self.rerun: RerunService | None = None
         if source is not None:
-            self.rerun = RerunService(source, model, model.inputs, max_workers=max_workers)
+            self.rerun = RerunService(
+                source, model, model.inputs, max_workers=max_workers, prewarm=prewarm
+            )
             self.base_variant = self.rerun.base
         else:
             cfg = resolve_config(model.config) if model.config else Config().resolved()
@@ -875,37 +871,8 @@ class ViewerApp:
         self.sessions: dict[int, ClientSession] = {}
         self._lock = threading.Lock()
         self._stopped = threading.Event()
-        self._prewarm: threading.Timer | None = None
-        self._prewarm_due = float("inf")
-        if prewarm and self.rerun is not None:
-            self._schedule_prewarm(PREWARM_IDLE_S)
         self.server.on_client_disconnect(self._disconnect)
         self.server.on_client_connect(self._connect)  # also runs for clients already here
-
-    def _schedule_prewarm(self, delay: float) -> None:
-        """Start the re-run worker ``delay`` seconds from now (the earliest request wins).
-
-        The worker (a process that imports the estimator and loads the inputs) competes with
-        the browser for the CPU; started at once it cost about 1 s of the first frame on two
-        cores (docs/viewer.md). So it starts :data:`PREWARM_AFTER_FIRST_FRAME_S` after the
-        first frame is drawn, or :data:`PREWARM_IDLE_S` after the server starts when no
-        browser comes; a toggle before then starts a worker itself."""
-        if self.rerun is None or self._stopped.is_set():
-            return
-        due = time.monotonic() + delay
-        with self._lock:
-            if self._prewarm is not None:
-                if self._prewarm_due <= due:
-                    return
-                self._prewarm.cancel()
-            t = threading.Timer(delay, self.rerun.prewarm)
-            t.daemon = True
-            self._prewarm, self._prewarm_due = t, due
-        t.start()
-
-    def first_frame_drawn(self) -> None:
-        """A session drew its first frame (the prewarm may go ahead shortly)."""
-        self._schedule_prewarm(PREWARM_AFTER_FIRST_FRAME_S)
 
     @property
     def host(self) -> str:
@@ -965,8 +932,6 @@ class ViewerApp:
             self.sessions.clear()
         for s in sessions:
             s.close()
-        if self._prewarm is not None:
-            self._prewarm.cancel()
         if self.rerun is not None:
             self.rerun.close()
         self.server.stop()

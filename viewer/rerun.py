@@ -14,9 +14,9 @@ configuration; :class:`RerunService` gives the :class:`Variant` for it:
   :meth:`~RerunService.release` it when they switch: a job nobody is waiting for any more is
   cancelled (the worker checks between frames, and is killed if it does not stop).
 
-:meth:`RerunService.prewarm` starts one worker that loads the inputs, so the first toggle
-does not pay for the process start and the imports (the viewer calls it once the first frame
-is drawn).
+:meth:`RerunService.prewarm` (called when the service starts, unless ``prewarm=False``)
+starts one worker that loads the inputs, so the first toggle does not pay for the process
+start and the imports. Workers run at a lower priority (:data:`WORKER_NICENESS`).
 """
 
 from __future__ import annotations
@@ -55,6 +55,11 @@ CANCEL_GRACE_SECONDS = 5.0
 """A worker that has not stopped this long after a cancel is killed (and replaced)."""
 PARENT_POLL_SECONDS = 1.0
 """An idle worker checks this often whether the viewer that started it still exists."""
+WORKER_NICENESS = 10
+"""Workers run this much nicer than the viewer: a re-run is background work, the viewer and
+the browser showing it come first. On an idle machine it changes nothing; on two cores it is
+what lets the worker start (imports, inputs) while a software-rendered browser draws the
+first frame without slowing it (docs/viewer.md, "Performance")."""
 DEFAULT_MAX_WORKERS = 2
 DEFAULT_MAX_CACHED = 8
 
@@ -204,6 +209,8 @@ class _StreamSink:
 def worker_main(jobs: Any, results: Any, cancel: Any, worker_id: int) -> None:
     """Entry point of a re-run worker process: take ``(job_id, source, config)`` jobs until
     ``None``; ``cancel.value == job_id`` stops a job between frames."""
+    with contextlib.suppress(OSError, AttributeError):  # AttributeError: no os.nice here
+        os.nice(WORKER_NICENESS)
     from bpda_slam.core.estimator import Estimator
     from bpda_slam.core.pipeline import PipelineCancelled, run_pipeline
 
@@ -309,7 +316,7 @@ class RerunService:
         *,
         max_workers: int = DEFAULT_MAX_WORKERS,
         max_cached: int = DEFAULT_MAX_CACHED,
-        prewarm: bool = False,
+        prewarm: bool = True,
     ) -> None:
         self.source = str(source)
         self.inputs = inputs
