@@ -156,6 +156,74 @@ class Detection:
         object.__setattr__(self, "covariance", 0.5 * (cov + cov.T))
         object.__setattr__(self, "class_probs", probs / probs.sum())
 
+    @classmethod
+    def batch(
+        cls,
+        positions: np.ndarray,
+        covariances: np.ndarray,
+        class_probs: np.ndarray,
+        scores: np.ndarray | None = None,
+        gt_landmarks: np.ndarray | None = None,
+        has_gt: bool = False,
+    ) -> tuple[Detection, ...]:
+        """``N`` detections from stacked arrays ``(N, 3)``, ``(N, 3, 3)``, ``(N, K)``, checked
+        as the constructor checks one (same rules, vectorised: one Cholesky of the stack);
+        ``gt_landmarks`` ``(N,)`` with ``-1`` for none. A detection that fails is reported by
+        the constructor's own error, prefixed with its index in the batch."""
+        pos = np.asarray(positions, dtype=float)
+        cov = np.asarray(covariances, dtype=float)
+        probs = np.asarray(class_probs, dtype=float)
+        n = len(pos)
+        if not (
+            pos.shape == (n, 3)
+            and cov.shape == (n, 3, 3)
+            and probs.ndim == 2
+            and len(probs) == n
+            and probs.shape[1] > 0
+        ):
+            raise TypesError(
+                f"detections: expected (N, 3), (N, 3, 3), (N, K) arrays, got {pos.shape}, "
+                f"{cov.shape}, {probs.shape}"
+            )
+        ok = bool(np.isfinite(pos).all() and np.isfinite(cov).all()) and bool(
+            np.isfinite(probs).all() and (probs >= 0).all()
+        )
+        if ok and n:
+            sums = probs.sum(axis=1)
+            scale = np.maximum(1.0, np.abs(cov).max(axis=(1, 2)))
+            asym = np.abs(cov - np.transpose(cov, (0, 2, 1))).max(axis=(1, 2))
+            ok = bool((np.abs(sums - 1.0) <= 1e-3).all() and (asym <= 1e-9 * scale).all())
+            if ok:
+                try:
+                    np.linalg.cholesky(cov)
+                except np.linalg.LinAlgError:
+                    ok = False
+        if not ok:  # find the culprit and raise its own error
+            for i in range(n):
+                try:
+                    cls(pos[i], cov[i], probs[i])
+                except TypesError as exc:
+                    raise TypesError(f"detection {i}: {exc}") from None
+            raise AssertionError("the batch failed a check that no single detection fails")
+        sym = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
+        norm = probs / probs.sum(axis=1, keepdims=True) if n else probs
+        out = []
+        for i in range(n):
+            d = object.__new__(cls)
+            g = None if gt_landmarks is None or gt_landmarks[i] < 0 else int(gt_landmarks[i])
+            for name, value in (
+                ("position", pos[i]),
+                ("covariance", sym[i]),
+                ("class_probs", norm[i]),
+                ("score", None if scores is None else float(scores[i])),
+                ("gt_landmark", g),
+                ("has_gt", bool(has_gt)),
+                ("source_index", None),
+            ):
+                object.__setattr__(d, name, value)
+            out.append(d)
+        return tuple(out)
+
 
 @dataclass(frozen=True)
 class Frame:

@@ -66,16 +66,13 @@ class SimLog:
     def frame(self, index: int) -> Frame:
         """Build frame ``index`` as the core ``Frame`` (its constructors check every field)."""
         a, b = int(self.det_offsets[index]), int(self.det_offsets[index + 1])
-        detections = tuple(
-            Detection(
-                position=self.det_position[i],
-                covariance=self.det_covariance[i],
-                class_probs=self.det_probs[i],
-                score=float(self.det_score[i]),
-                gt_landmark=int(self.det_gt[i]) if self.det_gt[i] >= 0 else None,
-                has_gt=True,
-            )
-            for i in range(a, b)
+        detections = Detection.batch(
+            self.det_position[a:b],
+            self.det_covariance[a:b],
+            self.det_probs[a:b],
+            scores=self.det_score[a:b],
+            gt_landmarks=self.det_gt[a:b],
+            has_gt=True,
         )
         return Frame(
             index=index,
