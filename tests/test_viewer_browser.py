@@ -174,8 +174,10 @@ def test_open_log_first_frame_and_scrub(browser: Any, small_log: Path) -> None:
         assert shown_frame(page) == 59  # a finished log opens on its last frame
         assert first < 20  # acceptance target 5 s, measured in docs/viewer.md
         page.wait_for_function("() => document.querySelector('canvas') !== null", timeout=10_000)
-        time.sleep(1.0)
-        assert canvas_ink(page) > 0.01  # the scene is drawn, not a blank canvas
+        end = time.monotonic() + 15  # a software-rendered canvas may lag the panel
+        while (ink := canvas_ink(page)) <= 0.01 and time.monotonic() < end:
+            time.sleep(0.3)
+        assert ink > 0.01, f"the scene is not drawn (ink {ink:.4f})"
         page.screenshot(path=str(ARTIFACTS / "viewer-open.png"))
         scrub_to(page, 7)
         assert page.get_by_role("slider").first.get_attribute("aria-valuenow") == "7"
