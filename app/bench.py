@@ -180,8 +180,10 @@ def _execute_run(spec: RunSpec) -> RunResult:
     from bpda_slam.datasets.registry import open_dataset
 
     t0 = time.perf_counter()
-    cfg = build_config(strategy=spec.strategy, overrides=dict(spec.overrides), seed=spec.seed)
     ds = open_dataset(spec.dataset, seed=spec.seed)
+    cfg = build_config(
+        strategy=spec.strategy, overrides=dict(spec.overrides), seed=spec.seed, dataset=ds
+    )
     ds = scope_ground_truth(ds, math.ceil(cfg.landmarks.min_observations))
     stop = None
     if spec.timebox_s is not None:

@@ -141,24 +141,36 @@ def run_cmd(
     log: Annotated[
         Path | None, typer.Option(help="write a run log (MCAP, opens in the viewer)")
     ] = None,
+    no_dataset_settings: Annotated[
+        bool,
+        typer.Option(
+            "--no-dataset-settings",
+            help="ignore the settings a data set states about its own data (e.g. victoria-park's "
+            "odometry units); by default they apply below --config and --set",
+        ),
+    ] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bar or table")] = False,
 ) -> None:
     """Run an association strategy over a data set and print its metrics.
 
     DATASET may also be a run log: its inputs are replayed with this run's configuration.
+    A data set may state settings of its own data (docs/datasets.md, "Data set settings"):
+    they apply below --config and --set, are printed on stderr and recorded in the resolved
+    configuration.
     """
-    from bpda_slam.app.run import RunError, build_config, run, write_export, write_tum
+    from bpda_slam.app.run import (
+        RunError,
+        build_config,
+        describe_dataset_settings,
+        run,
+        write_export,
+        write_tum,
+    )
     from bpda_slam.app.sinks import ProgressSink
     from bpda_slam.core.config import ConfigError
     from bpda_slam.datasets.registry import DatasetError, open_dataset
 
     try:
-        cfg = build_config(
-            strategy=strategy,
-            config_file=str(config) if config else None,
-            overrides=set_ or [],
-            seed=seed,
-        )
         ros2_opts = None
         if ros2 or odom_topic or detections_topic or classes:
             ros2_opts = {
@@ -167,8 +179,19 @@ def run_cmd(
                 "classes": classes,
             }
         ds = open_dataset(dataset, seed=seed, ros2=ros2_opts)
+        cfg = build_config(
+            strategy=strategy,
+            config_file=str(config) if config else None,
+            overrides=set_ or [],
+            seed=seed,
+            dataset=ds,
+            use_dataset_settings=not no_dataset_settings,
+        )
     except (ConfigError, RunError, DatasetError, ValueError) as exc:
         _fail(str(exc))
+    note = describe_dataset_settings(ds, cfg, enabled=not no_dataset_settings)
+    if note and not quiet:
+        typer.secho(note, fg=typer.colors.CYAN, err=True)
     sinks = [] if quiet else [ProgressSink(f"{cfg.strategy.value} on {ds.name}")]
     try:
         outcome = run(ds, cfg, sinks, log=log)
@@ -375,8 +398,10 @@ def demo_cmd(
     if no_view:
         from bpda_slam.app.run import build_config, run
         from bpda_slam.app.sinks import ProgressSink
+        from bpda_slam.datasets.registry import open_dataset
 
-        outcome = run(dataset, build_config(), [ProgressSink(f"bpda-gmm on {dataset}")])
+        ds = open_dataset(dataset)
+        outcome = run(ds, build_config(dataset=ds), [ProgressSink(f"bpda-gmm on {dataset}")])
         print_metrics(outcome.metrics, f"bpda-gmm on {dataset}")
         return
     from bpda_slam.viewer.app import serve_demo

@@ -14,12 +14,23 @@ from typing import Any
 
 import numpy as np
 
-from bpda_slam.core.config import Config, Strategy, apply_overrides, load_config_file
+from bpda_slam.core.config import (
+    Config,
+    ConfigError,
+    Strategy,
+    apply_dataset_settings,
+    apply_overrides,
+    merge_config_data,
+    override_pairs,
+    read_config_file,
+    user_keys,
+)
 from bpda_slam.core.estimator import Estimator
 from bpda_slam.core.geometry import T_from_quat, quat_from_T
 from bpda_slam.core.metrics import evaluate_run
 from bpda_slam.core.pipeline import run_pipeline
 from bpda_slam.core.types import Dataset, RunSummary, Sink
+from bpda_slam.datasets.base import dataset_settings
 from bpda_slam.datasets.registry import open_dataset
 
 
@@ -42,16 +53,37 @@ def build_config(
     overrides: Sequence[str] | dict[str, Any] | None = None,
     seed: int | None = None,
     base: Config | None = None,
+    dataset: Dataset | None = None,
+    use_dataset_settings: bool = True,
 ) -> Config:
-    """The resolved configuration: ``base`` (or defaults) < file < overrides < strategy/seed."""
+    """The resolved configuration, lowest first: ``base`` (or the defaults) < the data set's
+    settings (:func:`dataset_settings`, unless ``use_dataset_settings`` is false) < the
+    configuration file < ``overrides`` < ``strategy``/``seed``.
+
+    The file and the overrides change only the keys they set, so a data set's setting holds
+    unless the user gives that key; ``Config.dataset_settings`` records which were applied.
+    """
     config = base if base is not None else Config()
-    if config_file:
-        config = load_config_file(config_file)
-    if overrides:
-        config = apply_overrides(
-            config, list(overrides) if not isinstance(overrides, dict) else overrides
+    file_data = read_config_file(config_file) if config_file else {}
+    pairs = (
+        override_pairs(list(overrides) if not isinstance(overrides, dict) else overrides)
+        if overrides
+        else {}
+    )
+    applied: dict[str, Any] = {}
+    if dataset is not None and use_dataset_settings:
+        config = apply_dataset_settings(
+            config, dataset_settings(dataset), user_keys(file_data) | set(pairs)
         )
-    updates: dict[str, Any] = {}
+        applied = dict(config.dataset_settings)
+    if file_data:
+        try:
+            config = merge_config_data(config, file_data)
+        except ConfigError as exc:
+            raise ConfigError(f"{config_file}: {exc}") from exc
+    if pairs:
+        config = apply_overrides(config, pairs)
+    updates: dict[str, Any] = {"dataset_settings": applied}
     if strategy is not None:
         try:
             updates["strategy"] = Strategy(strategy)
@@ -60,7 +92,26 @@ def build_config(
             raise RunError(f"unknown strategy {strategy!r} (one of: {names})") from exc
     if seed is not None:
         updates["seed"] = seed
-    return config.model_copy(update=updates) if updates else config
+    return config.model_copy(update=updates)
+
+
+def describe_dataset_settings(dataset: Dataset, config: Config, enabled: bool = True) -> str | None:
+    """One line naming the settings ``dataset`` states and whether ``config`` applied each
+    (``None`` when it states none); the CLI prints it. ``enabled`` is false when the user
+    switched them off (``--no-dataset-settings``)."""
+    stated = dataset_settings(dataset)
+    if not stated:
+        return None
+    items = ", ".join(
+        f"{k}={json.dumps(v)}"
+        + ("" if not enabled or k in config.dataset_settings else " (overridden by yours)")
+        for k, v in sorted(stated.items())
+    )
+    if not enabled:
+        return f"{dataset.name}: settings of its data not applied (--no-dataset-settings): {items}"
+    return (
+        f"{dataset.name}: applying settings of its data (--no-dataset-settings to ignore): {items}"
+    )
 
 
 def compute_metrics(dataset: Dataset, summary: RunSummary, config: Config) -> dict[str, Any]:

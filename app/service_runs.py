@@ -145,8 +145,8 @@ def worker_main(spec: RunSpec, conn: Any, cancel: Any) -> None:
         from bpda_slam.core.pipeline import PipelineCancelled
         from bpda_slam.datasets.registry import open_dataset
 
-        config = build_config(strategy=spec.strategy, overrides=spec.overrides)
         ds = open_dataset(spec.source)
+        config = build_config(strategy=spec.strategy, overrides=spec.overrides, dataset=ds)
         conn.send(("started", len(ds)))
         last = [0.0]
 

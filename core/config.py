@@ -8,6 +8,7 @@ resolved configuration written into every run log and export.
 from __future__ import annotations
 
 import enum
+from collections.abc import Set as AbstractSet
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -228,10 +229,23 @@ class Config(_Section):
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
     metrics: MetricsConfig = Field(default_factory=MetricsConfig)
+    dataset_settings: dict[str, Any] = Field(
+        default_factory=dict,
+        description="provenance: the settings (dotted keys) that the data set stated as facts "
+        "of its data and that this run applied below the user's configuration "
+        "(:func:`apply_dataset_settings`); their values are already in the sections above",
+    )
 
     def resolved(self) -> dict[str, Any]:
         """The JSON-serialisable resolved configuration (written with every result)."""
         return self.model_dump(mode="json")
+
+
+_SECTIONS = frozenset(
+    name
+    for name, f in Config.model_fields.items()
+    if isinstance(f.annotation, type) and issubclass(f.annotation, _Section)
+)
 
 
 def _parse_scalar(text: str) -> Any:
@@ -243,20 +257,26 @@ def _parse_scalar(text: str) -> Any:
         return text
 
 
+def override_pairs(overrides: dict[str, Any] | list[str]) -> dict[str, Any]:
+    """``--set`` strings ``["tempering.enabled=false"]`` as a mapping (a mapping as it is)."""
+    if not isinstance(overrides, list):
+        return dict(overrides)
+    pairs: dict[str, Any] = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected key=value")
+        key, value = item.split("=", 1)
+        pairs[key.strip()] = _parse_scalar(value.strip())
+    return pairs
+
+
 def apply_overrides(config: Config, overrides: dict[str, Any] | list[str]) -> Config:
     """Return a copy of ``config`` with dotted-key overrides applied.
 
     ``overrides`` is a mapping ``{"tempering.enabled": False}`` or ``--set`` strings
     ``["tempering.enabled=false"]``. An unknown key raises :class:`ConfigError` naming it.
     """
-    if isinstance(overrides, list):
-        pairs: dict[str, Any] = {}
-        for item in overrides:
-            if "=" not in item:
-                raise ConfigError(f"override {item!r}: expected key=value")
-            key, value = item.split("=", 1)
-            pairs[key.strip()] = _parse_scalar(value.strip())
-        overrides = pairs
+    overrides = override_pairs(overrides)
     data = config.model_dump(mode="json")
     for key, value in overrides.items():
         parts = key.split(".")
@@ -271,6 +291,52 @@ def apply_overrides(config: Config, overrides: dict[str, Any] | list[str]) -> Co
     return load_config(data)
 
 
+def user_keys(data: dict[str, Any]) -> set[str]:
+    """The dotted keys a configuration mapping sets: ``{"tempering": {"enabled": False}}`` ->
+    ``{"tempering.enabled"}`` (a section's fields one level down, top-level fields as they are).
+    """
+    keys: set[str] = set()
+    for key, value in data.items():
+        if key in _SECTIONS and isinstance(value, dict):
+            keys.update(f"{key}.{field}" for field in value)
+        else:
+            keys.add(key)
+    return keys
+
+
+def merge_config_data(config: Config, data: dict[str, Any]) -> Config:
+    """``config`` with the keys set in ``data`` (a nested mapping, as in a YAML file) replaced;
+    the keys ``data`` does not set keep their value in ``config``."""
+    merged = config.model_dump(mode="json")
+    for key, value in data.items():
+        if key in _SECTIONS and isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return load_config(merged)
+
+
+def apply_dataset_settings(
+    config: Config, settings: dict[str, Any], user_set: AbstractSet[str] = frozenset()
+) -> Config:
+    """Apply the estimator settings a data set states about its own data, below the user's.
+
+    ``settings`` maps dotted keys to values (``{"frontend.relative_pose_scale": 0.0022}``):
+    facts of the data's sensor model that the estimator cannot learn (for example in which
+    units an odometry covariance is given), never tuning. Keys in ``user_set`` (the ones the
+    user's configuration file or ``--set`` gives) are not applied: the user always wins. The
+    applied ones are recorded in ``Config.dataset_settings`` so that the resolved configuration
+    written with every result says where they came from (docs/datasets.md, "Data set
+    settings"). An unknown key or invalid value raises :class:`ConfigError` naming it.
+    """
+    applied = {k: v for k, v in sorted(settings.items()) if k not in user_set}
+    try:
+        out = apply_overrides(config, applied) if applied else config
+    except ConfigError as exc:
+        raise ConfigError(f"data set settings: {exc}") from exc
+    return out.model_copy(update={"dataset_settings": applied})
+
+
 def load_config(data: dict[str, Any] | None = None) -> Config:
     """Validate a configuration mapping (from YAML, JSON or a run log)."""
     from pydantic import ValidationError
@@ -283,7 +349,16 @@ def load_config(data: dict[str, Any] | None = None) -> Config:
 
 
 def load_config_file(path: str) -> Config:
-    """Load a YAML or JSON configuration file."""
+    """Load a YAML or JSON configuration file (defaults for the keys it does not set)."""
+    data = read_config_file(path)
+    try:
+        return load_config(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def read_config_file(path: str) -> dict[str, Any]:
+    """The mapping a YAML or JSON configuration file holds (not yet validated)."""
     import yaml
 
     try:
@@ -295,7 +370,4 @@ def load_config_file(path: str) -> Config:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
-    try:
-        return load_config(data)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
+    return data

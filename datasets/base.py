@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from bpda_slam.core.types import Frame, GroundTruthLandmark, SensorModel
 
@@ -14,6 +15,13 @@ class InMemoryDataset:
 
     Satisfies :class:`bpda_slam.core.types.Dataset`. ``extra`` carries reader-specific facts
     (for example how many malformed detections were skipped, or where a truncated file stopped).
+
+    ``settings`` are estimator settings, as dotted configuration keys, that are facts of this
+    data set's data rather than choices (for example the factor that turns an odometry
+    covariance given in the units of the detections back into metres and radians). The run's
+    configuration builder applies them below the user's configuration file and ``--set``, and
+    records them in ``Config.dataset_settings`` (``bpda_slam.app.run.build_config``;
+    docs/datasets.md, "Data set settings"). Never tuning values.
     """
 
     name: str
@@ -23,6 +31,7 @@ class InMemoryDataset:
     ground_truth_landmarks: tuple[GroundTruthLandmark, ...] | None = None
     description: str = ""
     extra: dict = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -40,3 +49,10 @@ class InMemoryDataset:
     @property
     def skipped_detections(self) -> int:
         return sum(f.skipped_detections for f in self.frames)
+
+
+def dataset_settings(dataset: object) -> dict[str, Any]:
+    """The estimator settings (dotted configuration keys) that ``dataset`` states as facts of
+    its data (:attr:`InMemoryDataset.settings`; docs/datasets.md, "Data set settings"); empty
+    for a data set that states none (any other frame source)."""
+    return dict(getattr(dataset, "settings", None) or {})

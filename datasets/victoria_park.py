@@ -895,6 +895,7 @@ def build_dataset(
     if calibration is not None:
         extra["odometry_calibration"] = calibration
     return InMemoryDataset(
+        settings=data_settings(calibration),
         name=spec,
         class_names=CLASS_NAMES,
         frames=LazyFrames(n, build),
@@ -932,6 +933,26 @@ def odometry_steps(
         "relative_pose_scale": 1.0 / scale,
     }
     return model.corrected(log.odometry), scale * model.step_covariances(log.odometry), summary
+
+
+def data_settings(calibration: dict[str, Any] | None) -> dict[str, Any]:
+    """The estimator settings this data set states about its data (``InMemoryDataset.settings``,
+    applied below the user's configuration; docs/datasets.md, "Data set settings").
+
+    With the calibrated odometry (``calibration`` is its summary): its covariance is the
+    calibrated noise in the units of the file's detection covariance (``odometry_scale``), and
+    ``relative_pose_scale`` turns it back into metres and radians, which is what the relative
+    gate (``frontend.relative_pose_uncertainty``, DESIGN.md §2.1, docs/loop-closure.md) needs;
+    with that factor the covariance is an honest, data-measured model of the odometry's
+    uncertainty, so the gate applies. The file's odometry (``calibration`` is ``None``) is a
+    placeholder 12-22 sigma too small: no setting (the gate would not be honest).
+    """
+    if calibration is None:
+        return {}
+    return {
+        "frontend.relative_pose_uncertainty": True,
+        "frontend.relative_pose_scale": float(calibration["relative_pose_scale"]),
+    }
 
 
 def list_victoria_park() -> list[DatasetInfo]:

@@ -11,6 +11,7 @@ temporary cache (``$BPDA_SLAM_CACHE``), so the user's cache is never touched.
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import time
 from collections.abc import Iterator
@@ -147,6 +148,44 @@ def test_victoria_park_calibrated_odometry(
     np.testing.assert_allclose(
         scaled[3].odometry.covariance[3, 3], 2 * model.step_covariances(vp_log.odometry)[2, 0, 0]
     )
+
+
+def test_victoria_park_states_its_odometry_units(vp_full: InMemoryDataset, tmp_path: Path) -> None:
+    """The calibrated odometry's covariance is in the units of the file's detections; the data
+    set states the factor back to metres and radians and that the relative gate applies
+    (docs/datasets.md "Data set settings"), and the command applies it below the user's."""
+    scale = vp_full.extra["odometry_calibration"]["relative_pose_scale"]
+    assert vp_full.settings == {
+        "frontend.relative_pose_uncertainty": True,
+        "frontend.relative_pose_scale": pytest.approx(scale),
+    }
+    assert vp.open_victoria_park("", {"frames": "5", "odometry": "file"}).settings == {}
+    scaled = vp.open_victoria_park("", {"frames": "5", "odometry_scale": "4"})
+    assert scaled.settings["frontend.relative_pose_scale"] == pytest.approx(0.25)
+
+    from typer.testing import CliRunner
+
+    from bpda_slam.app.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "r.json"
+    args = ["run", "victoria-park?frames=40", "--export", str(out), "--metrics-json", "-"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "applying settings of its data" in res.stderr and "relative_pose_scale" in res.stderr
+    assert json.loads(res.stdout)["frames"] == 40  # stdout stays the metrics JSON
+    cfg = json.loads(out.read_text())["config"]
+    assert cfg["frontend"]["relative_pose_uncertainty"] is True
+    assert cfg["frontend"]["relative_pose_scale"] == pytest.approx(scale)
+    assert set(cfg["dataset_settings"]) == {
+        "frontend.relative_pose_uncertainty",
+        "frontend.relative_pose_scale",
+    }
+    res = runner.invoke(app, [*args, "--no-dataset-settings"])
+    assert res.exit_code == 0 and "not applied" in res.stderr
+    cfg = json.loads(out.read_text())["config"]
+    assert cfg["frontend"]["relative_pose_uncertainty"] is False
+    assert cfg["frontend"]["relative_pose_scale"] == 1.0 and cfg["dataset_settings"] == {}
 
 
 def test_victoria_park_reference(vp_full: InMemoryDataset, vp_log: vp.VictoriaParkLog) -> None:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from bpda_slam.core.config import Config, ConfigError
+from bpda_slam.core.config import Config, ConfigError, apply_dataset_settings
 from bpda_slam.core.types import LandmarkStatus
 
 from .evaluation import TABLE_ROWS
@@ -1010,10 +1010,15 @@ def serve_demo(
 ) -> ViewerHandle:
     """Simulate ``dataset``, run the estimator live and stream every step into the viewer
     (``bpda-slam demo``); the finished run stays open for scrubbing and re-runs."""
+    from bpda_slam.datasets.base import dataset_settings
     from bpda_slam.datasets.registry import open_dataset
 
     ds = open_dataset(dataset)
-    cfg = config if config is not None else Config()
+    cfg = (
+        config
+        if config is not None
+        else apply_dataset_settings(Config(), dataset_settings(ds))  # docs/datasets.md
+    )
     model = LiveRun(f"{cfg.strategy.value} on {ds.name}", DatasetInputs(ds))
     model.start(cfg.resolved(), len(ds), ds.class_names)
     app = ViewerApp(model, source=dataset, host=host, port=port, prewarm=prewarm)
