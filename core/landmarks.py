@@ -9,6 +9,8 @@ landmark id) so the gate and the spatial index work on arrays, not Python object
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .gating import SpatialIndex
@@ -158,9 +160,38 @@ class LandmarkMap:
         self.mean[ids] = np.einsum("nij,nj->ni", cov, self.eta[ids])
         self.index.set_many(ids, self.mean[ids])
 
+    def reached_min_observations(self, j: int) -> bool:
+        """Whether landmark ``j`` has been observed ``min_observations`` times (DESIGN.md §2.7).
+
+        The soft count ``n_j`` is the *expected* number of its observations: the birth counts
+        1 and each later detection its association weight ``w``. Three sightings of one tree
+        with weights 0.99 give ``n_j = 2.98``, which never reaches 3 although the landmark is
+        98% surely seen three times. So the count has reached ``m = ceil(min_observations)``
+        when its median has: ``P(N >= m) >= 1/2`` for ``N = 1 + sum_i Bernoulli(w_i)`` (the
+        Poisson-binomial distribution of the weights). The mean reaching ``m`` implies it; the
+        median of a Poisson-binomial is ``floor(n_j)`` or ``ceil(n_j)``, so only landmarks with
+        ``m - 1 < n_j < m`` need the distribution (docs/datasets.md, victoria-park)."""
+        n, m_obs = float(self.n[j]), self.min_observations
+        if n >= m_obs - 1e-9:
+            return True
+        m = math.ceil(m_obs - 1e-9)
+        if n <= m - 1 or len(self.detections[j]) < m:
+            return False
+        # P(N >= m) by dynamic programming over the detections' weights (at most m states)
+        p = np.zeros(m + 1)
+        p[0] = 1.0
+        for _, _, w in self.detections[j]:
+            w = min(max(w, 0.0), 1.0)
+            top = p[m] + w * p[m - 1]
+            p[1:m] = p[1:m] * (1.0 - w) + p[0 : m - 1] * w
+            p[0] *= 1.0 - w
+            p[m] = top
+        return bool(p[m] >= 0.5)
+
     def confirm_ready(self) -> list[int]:
-        """Tentative landmarks whose soft count reached ``min_observations``: confirm them."""
-        done = [j for j in self._tentative if self.n[j] >= self.min_observations - 1e-9]
+        """Tentative landmarks that reached ``min_observations``
+        (:meth:`reached_min_observations`): confirm them."""
+        done = [j for j in self._tentative if self.reached_min_observations(j)]
         for j in done:
             self.status[j] = CONFIRMED
             self._tentative.discard(j)
@@ -185,7 +216,7 @@ class LandmarkMap:
             p_body = (self.mean[ids] - t) @ R
             self.visible_frames[ids] += sensor.visible(p_body).astype(np.int64)
         expired = ids[self.visible_frames[ids] > self.tentative_timeout]
-        return [int(j) for j in expired if self.n[j] < self.min_observations - 1e-9]
+        return [int(j) for j in expired if not self.reached_min_observations(int(j))]
 
     def merge(self, j: int, into: int) -> None:
         """Fold landmark ``j`` into ``into`` and discard ``j``: the information form adds
@@ -201,7 +232,7 @@ class LandmarkMap:
         self.last_seen[into] = max(self.last_seen[into], self.last_seen[j])
         self.detections[into].extend(self.detections[j])
         if self.status[into] == TENTATIVE and (
-            self.status[j] == CONFIRMED or self.n[into] >= self.min_observations - 1e-9
+            self.status[j] == CONFIRMED or self.reached_min_observations(into)
         ):
             self.status[into] = CONFIRMED
             self._tentative.discard(into)

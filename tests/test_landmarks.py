@@ -63,6 +63,49 @@ def test_confirmation_and_timeout_with_visibility() -> None:
     assert m.confirm_ready() == [behind] and m.status[behind] == CONFIRMED
 
 
+def _poisson_binomial_at_least(ws: list[float], m: int) -> float:
+    """P(sum of independent Bernoulli(w) >= m), by enumerating every outcome."""
+    import itertools
+
+    total = 0.0
+    for bits in itertools.product((0, 1), repeat=len(ws)):
+        if sum(bits) >= m:
+            total += float(np.prod([w if b else 1 - w for w, b in zip(ws, bits, strict=True)]))
+    return total
+
+
+def test_three_sightings_with_weights_below_one_confirm() -> None:
+    """A soft count of 2.98 from three sightings is three observations (DESIGN.md §2.7 as
+    :meth:`LandmarkMap.reached_min_observations` reads it); a timeout no longer discards it."""
+    m = LandmarkMap(1, a0=0.5, min_observations=3, tentative_timeout=1)
+    s, R = np.array([1.0]), 0.01 * np.eye(3)
+    j = m.birth(np.zeros(3), R, s, 0, 0)
+    for f in (1, 2):
+        m.update(j, np.zeros(3), np.linalg.inv(R), s, 0.99, f, 0)
+    assert m.n[j] < 3 and m.reached_min_observations(j)
+    assert m.age_tentative(5, np.eye(4), None) == [] or m.confirm_ready() == [j]
+    assert m.confirm_ready() == [j] and m.status[j] == CONFIRMED
+    # two sightings cannot make three, whatever the weights
+    k = m.birth(np.ones(3), R, s, 3, 0)
+    m.update(k, np.ones(3), np.linalg.inv(R), s, 1.0, 4, 0)
+    assert not m.reached_min_observations(k)
+
+
+@settings(max_examples=80, deadline=None)
+@given(ws=st.lists(st.floats(0.05, 1.0), min_size=0, max_size=7), m_obs=st.sampled_from([2, 3, 4]))
+def test_reached_min_observations_is_the_median_of_the_count(ws: list[float], m_obs: int) -> None:
+    """Against brute force: reached iff the mean count reached ``m`` or P(N >= m) >= 1/2."""
+    m = LandmarkMap(1, a0=0.5, min_observations=m_obs, tentative_timeout=10)
+    s, R = np.array([1.0]), 0.01 * np.eye(3)
+    j = m.birth(np.zeros(3), R, s, 0, 0)
+    for f, w in enumerate(ws, start=1):
+        m.update(j, np.zeros(3), np.linalg.inv(R), s, w, f, 0)
+    p = _poisson_binomial_at_least(ws, m_obs - 1)  # the birth is one sure observation
+    expected = 1 + sum(ws) >= m_obs - 1e-9 or p >= 0.5
+    if abs(p - 0.5) > 1e-9:
+        assert m.reached_min_observations(j) == expected
+
+
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 10_000), n1=st.integers(1, 6), n2=st.integers(1, 6))
 def test_merge_equals_one_landmark_built_from_both(seed: int, n1: int, n2: int) -> None:
@@ -95,5 +138,5 @@ def test_merge_equals_one_landmark_built_from_both(seed: int, n1: int, n2: int) 
     np.testing.assert_allclose(m.cov[a], ref.cov[r], atol=1e-9)
     np.testing.assert_allclose(m.a[a], ref.a[r], atol=1e-12)
     assert np.isclose(m.n[a], ref.n[r])
-    assert (m.status[a] == CONFIRMED) == (ref.n[r] >= 3)
+    assert (m.status[a] == CONFIRMED) == ref.reached_min_observations(r)
     assert len(m.detections[a]) == n1 + n2
