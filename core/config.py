@@ -92,6 +92,15 @@ class LandmarkConfig(_Section):
 
     min_observations: float = Field(3.0, gt=0)
     tentative_timeout: int = Field(10, ge=1)
+    confirm_probability: float = Field(
+        1.0,
+        ge=0.5,
+        le=1,
+        description="also confirm a tentative landmark once the probability that it was seen "
+        "min_observations times (Poisson-binomial over its association weights) reaches this; "
+        "1: the soft count alone (DESIGN.md §2.7), which three sightings with weights 0.99 "
+        "(n = 2.98) never reach",
+    )
     merge: bool = Field(
         True,
         description="merge two landmarks that pass each other's joint gate and were (almost) "

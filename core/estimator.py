@@ -60,7 +60,11 @@ class Estimator:
         self.sensor = sensor
         fe = config.frontend
         self.map = LandmarkMap(
-            self.K, fe.a0, config.landmarks.min_observations, config.landmarks.tentative_timeout
+            self.K,
+            fe.a0,
+            config.landmarks.min_observations,
+            config.landmarks.tentative_timeout,
+            config.landmarks.confirm_probability,
         )
         self.backend = Backend.from_config(config.backend)
         self.strategy = make_strategy(config)

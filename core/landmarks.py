@@ -29,9 +29,15 @@ class LandmarkMap:
     """The landmark set (a Gaussian mixture over the world) with a spatial index."""
 
     def __init__(
-        self, num_classes: int, a0: float, min_observations: float, tentative_timeout: int
+        self,
+        num_classes: int,
+        a0: float,
+        min_observations: float,
+        tentative_timeout: int,
+        confirm_probability: float = 1.0,
     ):
         self.K = int(num_classes)
+        self.confirm_probability = float(confirm_probability)
         self.a0 = float(a0)
         self.min_observations = float(min_observations)
         self.tentative_timeout = int(tentative_timeout)
@@ -166,16 +172,18 @@ class LandmarkMap:
         The soft count ``n_j`` is the *expected* number of its observations: the birth counts
         1 and each later detection its association weight ``w``. Three sightings of one tree
         with weights 0.99 give ``n_j = 2.98``, which never reaches 3 although the landmark is
-        98% surely seen three times. So the count has reached ``m = ceil(min_observations)``
-        when its median has: ``P(N >= m) >= 1/2`` for ``N = 1 + sum_i Bernoulli(w_i)`` (the
-        Poisson-binomial distribution of the weights). The mean reaching ``m`` implies it; the
-        median of a Poisson-binomial is ``floor(n_j)`` or ``ceil(n_j)``, so only landmarks with
-        ``m - 1 < n_j < m`` need the distribution (docs/datasets.md, victoria-park)."""
+        98% surely seen three times. So besides the soft count reaching ``min_observations``
+        (the rule of DESIGN.md §2.7), a landmark counts as seen ``m = ceil(min_observations)``
+        times when ``P(N >= m) >= confirm_probability`` for ``N = 1 + sum_i Bernoulli(w_i)``
+        (the Poisson-binomial distribution of the weights). ``confirm_probability = 1`` is the
+        soft-count rule alone; 1/2 is the median of the count. The median of a Poisson-binomial
+        is ``floor(n_j)`` or ``ceil(n_j)``, so for a probability of 1/2 or more only landmarks
+        with ``m - 1 < n_j < m`` can pass (docs/datasets.md, victoria-park)."""
         n, m_obs = float(self.n[j]), self.min_observations
         if n >= m_obs - 1e-9:
             return True
         m = math.ceil(m_obs - 1e-9)
-        if n <= m - 1 or len(self.detections[j]) < m:
+        if self.confirm_probability >= 1.0 or n <= m - 1 or len(self.detections[j]) < m:
             return False
         # P(N >= m) by dynamic programming over the detections' weights (at most m states)
         p = np.zeros(m + 1)
@@ -186,7 +194,7 @@ class LandmarkMap:
             p[1:m] = p[1:m] * (1.0 - w) + p[0 : m - 1] * w
             p[0] *= 1.0 - w
             p[m] = top
-        return bool(p[m] >= 0.5)
+        return bool(p[m] >= self.confirm_probability)
 
     def confirm_ready(self) -> list[int]:
         """Tentative landmarks that reached ``min_observations``

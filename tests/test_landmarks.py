@@ -77,32 +77,48 @@ def _poisson_binomial_at_least(ws: list[float], m: int) -> float:
 def test_three_sightings_with_weights_below_one_confirm() -> None:
     """A soft count of 2.98 from three sightings is three observations (DESIGN.md §2.7 as
     :meth:`LandmarkMap.reached_min_observations` reads it); a timeout no longer discards it."""
-    m = LandmarkMap(1, a0=0.5, min_observations=3, tentative_timeout=1)
     s, R = np.array([1.0]), 0.01 * np.eye(3)
+    soft = LandmarkMap(1, a0=0.5, min_observations=3, tentative_timeout=1, confirm_probability=1)
+    j = soft.birth(np.zeros(3), R, s, 0, 0)
+    for f in (1, 2):
+        soft.update(j, np.zeros(3), np.linalg.inv(R), s, 0.99, f, 0)
+    assert not soft.reached_min_observations(j)  # the soft count alone: 2.98 < 3
+    assert soft.age_tentative(5, np.eye(4), None) == []
+    assert soft.age_tentative(6, np.eye(4), None) == [j]  # discarded after its timeout
+
+    m = LandmarkMap(1, a0=0.5, min_observations=3, tentative_timeout=1, confirm_probability=0.9)
     j = m.birth(np.zeros(3), R, s, 0, 0)
     for f in (1, 2):
         m.update(j, np.zeros(3), np.linalg.inv(R), s, 0.99, f, 0)
-    assert m.n[j] < 3 and m.reached_min_observations(j)
+    assert m.n[j] < 3 and m.reached_min_observations(j)  # P(N >= 3) = 0.98
     assert m.age_tentative(5, np.eye(4), None) == [] or m.confirm_ready() == [j]
     assert m.confirm_ready() == [j] and m.status[j] == CONFIRMED
-    # two sightings cannot make three, whatever the weights
+    # two sightings cannot make three, whatever the weights; 0.9 and 0.9 are P = 0.81 < 0.9
     k = m.birth(np.ones(3), R, s, 3, 0)
     m.update(k, np.ones(3), np.linalg.inv(R), s, 1.0, 4, 0)
+    assert not m.reached_min_observations(k)
+    k = m.birth(2 * np.ones(3), R, s, 3, 0)
+    for f in (4, 5):
+        m.update(k, 2 * np.ones(3), np.linalg.inv(R), s, 0.9, f, 0)
     assert not m.reached_min_observations(k)
 
 
 @settings(max_examples=80, deadline=None)
-@given(ws=st.lists(st.floats(0.05, 1.0), min_size=0, max_size=7), m_obs=st.sampled_from([2, 3, 4]))
-def test_reached_min_observations_is_the_median_of_the_count(ws: list[float], m_obs: int) -> None:
-    """Against brute force: reached iff the mean count reached ``m`` or P(N >= m) >= 1/2."""
-    m = LandmarkMap(1, a0=0.5, min_observations=m_obs, tentative_timeout=10)
+@given(
+    ws=st.lists(st.floats(0.05, 1.0), min_size=0, max_size=7),
+    m_obs=st.sampled_from([2, 3, 4]),
+    q=st.sampled_from([0.5, 0.8, 0.95]),
+)
+def test_reached_min_observations_by_brute_force(ws: list[float], m_obs: int, q: float) -> None:
+    """Reached iff the mean count reached ``m`` or P(N >= m) >= confirm_probability."""
+    m = LandmarkMap(1, 0.5, min_observations=m_obs, tentative_timeout=10, confirm_probability=q)
     s, R = np.array([1.0]), 0.01 * np.eye(3)
     j = m.birth(np.zeros(3), R, s, 0, 0)
     for f, w in enumerate(ws, start=1):
         m.update(j, np.zeros(3), np.linalg.inv(R), s, w, f, 0)
     p = _poisson_binomial_at_least(ws, m_obs - 1)  # the birth is one sure observation
-    expected = 1 + sum(ws) >= m_obs - 1e-9 or p >= 0.5
-    if abs(p - 0.5) > 1e-9:
+    expected = 1 + sum(ws) >= m_obs - 1e-9 or p >= q
+    if abs(p - q) > 1e-9:
         assert m.reached_min_observations(j) == expected
 
 
