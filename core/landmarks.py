@@ -9,6 +9,8 @@ landmark id) so the gate and the spatial index work on arrays, not Python object
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .gating import SpatialIndex
@@ -27,9 +29,15 @@ class LandmarkMap:
     """The landmark set (a Gaussian mixture over the world) with a spatial index."""
 
     def __init__(
-        self, num_classes: int, a0: float, min_observations: float, tentative_timeout: int
+        self,
+        num_classes: int,
+        a0: float,
+        min_observations: float,
+        tentative_timeout: int,
+        confirm_probability: float = 1.0,
     ):
         self.K = int(num_classes)
+        self.confirm_probability = float(confirm_probability)
         self.a0 = float(a0)
         self.min_observations = float(min_observations)
         self.tentative_timeout = int(tentative_timeout)
@@ -158,9 +166,40 @@ class LandmarkMap:
         self.mean[ids] = np.einsum("nij,nj->ni", cov, self.eta[ids])
         self.index.set_many(ids, self.mean[ids])
 
+    def reached_min_observations(self, j: int) -> bool:
+        """Whether landmark ``j`` has been observed ``min_observations`` times (DESIGN.md §2.7).
+
+        The soft count ``n_j`` is the *expected* number of its observations: the birth counts
+        1 and each later detection its association weight ``w``. Three sightings of one tree
+        with weights 0.99 give ``n_j = 2.98``, which never reaches 3 although the landmark is
+        98% surely seen three times. So besides the soft count reaching ``min_observations``
+        (the rule of DESIGN.md §2.7), a landmark counts as seen ``m = ceil(min_observations)``
+        times when ``P(N >= m) >= confirm_probability`` for ``N = 1 + sum_i Bernoulli(w_i)``
+        (the Poisson-binomial distribution of the weights). ``confirm_probability = 1`` is the
+        soft-count rule alone; 1/2 is the median of the count. The median of a Poisson-binomial
+        is ``floor(n_j)`` or ``ceil(n_j)``, so for a probability of 1/2 or more only landmarks
+        with ``m - 1 < n_j < m`` can pass (docs/datasets.md, victoria-park)."""
+        n, m_obs = float(self.n[j]), self.min_observations
+        if n >= m_obs - 1e-9:
+            return True
+        m = math.ceil(m_obs - 1e-9)
+        if self.confirm_probability >= 1.0 or n <= m - 1 or len(self.detections[j]) < m:
+            return False
+        # P(N >= m) by dynamic programming over the detections' weights (at most m states)
+        p = np.zeros(m + 1)
+        p[0] = 1.0
+        for _, _, w in self.detections[j]:
+            w = min(max(w, 0.0), 1.0)
+            top = p[m] + w * p[m - 1]
+            p[1:m] = p[1:m] * (1.0 - w) + p[0 : m - 1] * w
+            p[0] *= 1.0 - w
+            p[m] = top
+        return bool(p[m] >= self.confirm_probability)
+
     def confirm_ready(self) -> list[int]:
-        """Tentative landmarks whose soft count reached ``min_observations``: confirm them."""
-        done = [j for j in self._tentative if self.n[j] >= self.min_observations - 1e-9]
+        """Tentative landmarks that reached ``min_observations``
+        (:meth:`reached_min_observations`): confirm them."""
+        done = [j for j in self._tentative if self.reached_min_observations(j)]
         for j in done:
             self.status[j] = CONFIRMED
             self._tentative.discard(j)
@@ -185,7 +224,7 @@ class LandmarkMap:
             p_body = (self.mean[ids] - t) @ R
             self.visible_frames[ids] += sensor.visible(p_body).astype(np.int64)
         expired = ids[self.visible_frames[ids] > self.tentative_timeout]
-        return [int(j) for j in expired if self.n[j] < self.min_observations - 1e-9]
+        return [int(j) for j in expired if not self.reached_min_observations(int(j))]
 
     def merge(self, j: int, into: int) -> None:
         """Fold landmark ``j`` into ``into`` and discard ``j``: the information form adds
@@ -201,7 +240,7 @@ class LandmarkMap:
         self.last_seen[into] = max(self.last_seen[into], self.last_seen[j])
         self.detections[into].extend(self.detections[j])
         if self.status[into] == TENTATIVE and (
-            self.status[j] == CONFIRMED or self.n[into] >= self.min_observations - 1e-9
+            self.status[j] == CONFIRMED or self.reached_min_observations(into)
         ):
             self.status[into] = CONFIRMED
             self._tentative.discard(into)
