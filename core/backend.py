@@ -83,7 +83,6 @@ _INDETERMINATE = re.compile(r"indetermina(?:n)?te", re.IGNORECASE)
 _NEAR_VARIABLE = re.compile(r"near variable\s+(\d+)")
 
 
-
 _M = TypeVar("_M", bound=Callable[..., Any])
 
 

@@ -552,15 +552,9 @@ def linearize_detections(
     scale = np.fromiter(
         (x for f in factors for x in f._cscales), dtype=float, count=int(sum(sizes))
     )
-    weights = np.fromiter(
-        (x for f in factors for x in f._cweights), dtype=float, count=len(scale)
-    )
+    weights = np.fromiter((x for f in factors for x in f._cweights), dtype=float, count=len(scale))
     W = np.array([f._whitening for f in factors])[fidx] / scale[:, None]
-    c = (
-        np.array([f._half_logdet for f in factors])[fidx]
-        + 3.0 * np.log(scale)
-        - np.log(weights)
-    )
+    c = np.array([f._half_logdet for f in factors])[fidx] + 3.0 * np.log(scale) - np.log(weights)
     starts = np.cumsum([0, *sizes[:-1]])
     extra = np.sqrt(2.0 * (c - np.minimum.reduceat(c, starts)[fidx]))
     return _linearize_table(

@@ -468,9 +468,7 @@ def test_auto_factorization_falls_back_to_qr_without_a_prior() -> None:
     for backend in backends.values():
         feed(backend, problem, range(4, len(problem.T_gt)))
         backend.finalize()
-    np.testing.assert_allclose(
-        auto.landmark(30), backends["qr"].landmark(30), atol=1e-6
-    )
+    np.testing.assert_allclose(auto.landmark(30), backends["qr"].landmark(30), atol=1e-6)
     np.testing.assert_allclose(auto.trajectory()[1], backends["qr"].trajectory()[1], atol=1e-6)
 
 

@@ -102,9 +102,7 @@ class ProbabilisticStrategy:
             entropy = np.where(n >= 2, -plogp.sum(axis=1) / np.log(np.maximum(n, 2)), 0.0)
             top2 = np.sort(post, axis=1)[:, -2:] if width >= 2 else np.ones((D, 2))
             ratio = np.where(top2[:, 0] > 0, top2[:, 1] / top2[:, 0], np.inf)
-        ambiguous = (n >= 2) & (
-            (entropy > self.ambiguity_entropy) | (ratio < self.ambiguity_ratio)
-        )
+        ambiguous = (n >= 2) & ((entropy > self.ambiguity_entropy) | (ratio < self.ambiguity_ratio))
         starts = np.cumsum(C) - C
         out: list[Hypotheses] = []
         for i, det in enumerate(dets):
