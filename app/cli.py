@@ -384,7 +384,7 @@ def view_cmd(
     port: Annotated[int, typer.Option(help="port (the next free one if taken)")] = 8080,
 ) -> None:
     """Open a run log in the browser viewer (prints the URL)."""
-    from bpda_slam.viewer.server import server_url, start_server
+    from bpda_slam.viewer.server import announce, start_server
 
     if not log.is_file():
         _fail(f"{log}: cannot open: {'is a directory' if log.is_dir() else 'no such file'}")
@@ -392,7 +392,7 @@ def view_cmd(
     # The server (viser only) starts before the estimator's modules are imported and the log
     # is indexed: a browser opening the URL loads the client meanwhile (docs/viewer.md).
     server = start_server(host, port, f"bpda-slam · {log.name}")
-    typer.echo(f"bpda-slam viewer ({log}): {server_url(server)}  (Ctrl+C to stop)")
+    announce(server, str(log))
     from bpda_slam.viewer.app import serve_log
 
     try:

@@ -70,7 +70,7 @@ from .scene import (
     legend_html,
     nearest_to_ray,
 )
-from .server import server_url, show_notice, start_server
+from .server import announce, server_url, show_notice, start_server
 from .timeline import SPEEDS, PlayClock, RenderWorker, next_event, slider_marks
 
 DEFAULT_HOST = "127.0.0.1"
@@ -989,7 +989,7 @@ class ViewerHandle:
 
 
 def _announce(handle: ViewerHandle, what: str) -> None:
-    print(f"bpda-slam viewer ({what}): {handle.url}  (Ctrl+C to stop)", flush=True)
+    announce(handle.app.server, what)
 
 
 def serve_model(
@@ -1031,7 +1031,7 @@ def serve_log(
     if server is None:
         server = start_server(host, port, f"bpda-slam · {Path(path).name}")
         if announce:
-            print(f"bpda-slam viewer ({path}): {server_url(server)}  (Ctrl+C to stop)", flush=True)
+            announce(server, str(path))
     notice = show_notice(server, f"opening {Path(path).name}…")
     try:
         model = LogRun(path)

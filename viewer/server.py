@@ -37,3 +37,8 @@ def server_url(server: Any) -> str:
     """The URL to open for ``server`` (loopback when bound to every interface)."""
     host = server.get_host()
     return f"http://{'127.0.0.1' if host in ('', '0.0.0.0') else host}:{int(server.get_port())}"
+
+
+def announce(server: Any, what: str) -> None:
+    """Print the line that tells the user where the viewer of ``what`` is."""
+    print(f"bpda-slam viewer ({what}): {server_url(server)}  (Ctrl+C to stop)", flush=True)
