@@ -377,6 +377,42 @@ def bench_cmd(
     typer.echo(f"wrote {path}")
 
 
+@app.command("bench-viewer")
+def bench_viewer_cmd(
+    log: Annotated[Path, typer.Argument(help="run log .mcap to open")],
+    reps: Annotated[
+        int, typer.Option(help="first-frame runs (a fresh view process and browser each)")
+    ] = 5,
+    scrubs: Annotated[int, typer.Option(help="scrubs to random frames (0: skip)")] = 200,
+    reruns: Annotated[int, typer.Option(help="tempering re-runs to time (0: skip)")] = 1,
+    chromium: Annotated[
+        str | None, typer.Option(help="Chromium executable (default: /usr/bin/chromium)")
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="also write the result as JSON")] = None,
+) -> None:
+    """Time the viewer on LOG: first frame after `bpda-slam view` in headless Chromium,
+    server-side scrub, re-run after a toggle (docs/viewer.md, "Performance")."""
+    from bpda_slam.app.bench_viewer import (
+        BenchViewerError,
+        format_result,
+        run_viewer_bench,
+        write_result,
+    )
+
+    if not log.is_file():
+        _fail(f"{log}: no such file")
+    try:
+        result = run_viewer_bench(
+            log, reps=reps, scrubs=scrubs, rerun_reps=reruns, chromium=chromium
+        )
+    except BenchViewerError as exc:
+        _fail(str(exc))
+    typer.echo(format_result(result))
+    if out is not None:
+        write_result(result, out)
+        typer.echo(f"wrote {out}")
+
+
 @app.command("view")
 def view_cmd(
     log: Annotated[Path, typer.Argument(help="run log .mcap (bpda-slam run ... --log)")],

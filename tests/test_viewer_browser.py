@@ -21,21 +21,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+from bpda_slam.app.bench_viewer import CHROMIUM_FLAGS, VIEWPORT
+
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"
 CHROMIUM = Path("/usr/bin/chromium")
-FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+FLAGS = list(CHROMIUM_FLAGS)  # NOTES.md, shared with ``bpda-slam bench-viewer``
 SPEC = "sim:aliased?frames=60&spacing=0.5"
 """Small on purpose: software WebGL (SwiftShader) is slow."""
-VIEWPORT = {"width": 1280, "height": 800}
 
 pytestmark = pytest.mark.skipif(
     not CHROMIUM.exists(),
@@ -314,3 +307,27 @@ def make_docs_screenshot(out: Path = ROOT / "docs" / "viewer.png") -> Path:
 
 if __name__ == "__main__":
     print(make_docs_screenshot())
+
+
+def test_bench_viewer_measures_a_log(small_log: Path, tmp_path: Path) -> None:
+    """``bpda-slam bench-viewer``: a fresh ``bpda-slam view`` process to the first frame in a
+    fresh browser, scrubs and a re-run, written as JSON."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "viewer-bench.json"
+    cmd = [sys.executable, "-m", "bpda_slam.app.cli", "bench-viewer", str(small_log)]
+    res = subprocess.run(
+        [*cmd, "--reps", "1", "--scrubs", "20", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )  # its own process: Playwright's sync API does not nest with this module's browser
+    assert res.returncode == 0, res.stdout + res.stderr
+    result = json.loads(out.read_text())
+    assert result["frames"] == 60
+    assert len(result["first_frame_s"]) == 1 and 0 < result["first_frame_s"][0] < 60
+    assert result["scrub_ms"]["n"] == 20 and 0 < result["scrub_ms"]["p95"] < 1000
+    assert len(result["rerun_s"]) == 1 and 0 < result["rerun_s"][0] < 120
+    assert "first frame after `bpda-slam view`" in res.stdout
+    _record_timing("bench_first_frame_s", result["first_frame_s"][0])
