@@ -755,3 +755,13 @@ def test_an_orphaned_rerun_worker_exits(run: dict[str, Any], tmp_path: Path) -> 
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_serve_log_announces_its_url(
+    run: dict[str, Any], capsys: pytest.CaptureFixture[str]
+) -> None:
+    handle = serve_log(run["path"], port=0, block=False, prewarm=False)
+    try:
+        assert f"bpda-slam viewer ({run['path']}): {handle.url}" in capsys.readouterr().out
+    finally:
+        handle.stop()

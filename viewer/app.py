@@ -70,7 +70,8 @@ from .scene import (
     legend_html,
     nearest_to_ray,
 )
-from .server import announce, server_url, show_notice, start_server
+from .server import announce as announce_url
+from .server import server_url, show_notice, start_server
 from .timeline import SPEEDS, PlayClock, RenderWorker, next_event, slider_marks
 
 DEFAULT_HOST = "127.0.0.1"
@@ -988,10 +989,6 @@ class ViewerHandle:
         self.stop()
 
 
-def _announce(handle: ViewerHandle, what: str) -> None:
-    announce(handle.app.server, what)
-
-
 def serve_model(
     model: RunModel,
     *,
@@ -1006,7 +1003,7 @@ def serve_model(
     app = ViewerApp(model, source=source, host=host, port=port, prewarm=prewarm)
     handle = ViewerHandle(app)
     if announce:
-        _announce(handle, model.label)
+        announce_url(app.server, model.label)
     if block:
         handle.wait()
     return handle
@@ -1031,7 +1028,7 @@ def serve_log(
     if server is None:
         server = start_server(host, port, f"bpda-slam · {Path(path).name}")
         if announce:
-            announce(server, str(path))
+            announce_url(server, str(path))
     notice = show_notice(server, f"opening {Path(path).name}…")
     try:
         model = LogRun(path)
@@ -1075,7 +1072,7 @@ def serve_demo(
     )
     handle = ViewerHandle(app, thread)
     if announce:
-        _announce(handle, f"live run on {dataset}")
+        announce_url(app.server, f"live run on {dataset}")
     thread.start()
     if block:
         handle.wait()
