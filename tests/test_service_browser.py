@@ -14,20 +14,13 @@ from typing import Any
 import httpx
 import pytest
 
+from bpda_slam.app.bench_viewer import CHROMIUM_FLAGS
 from bpda_slam.app.service_testing import ServiceProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"
 CHROMIUM = Path("/usr/bin/chromium")
-FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+FLAGS = list(CHROMIUM_FLAGS)  # NOTES.md, shared with the viewer's tests and bench-viewer
 # long enough (a few seconds even on a quiet machine) for the 1 s poll to see it mid-way
 RUN_SPEC = "sim:aliased?frames=600&spacing=0.5"
 """Small on purpose: software WebGL (SwiftShader) is slow."""
