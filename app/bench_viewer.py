@@ -6,7 +6,9 @@ Three measurements of one run log, in one run, on this machine:
   that was launched just before (a new browser each time: no compiled shaders, no cache)
   opens the URL as soon as the server answers; the time is from starting the process to the
   frame readout showing a frame. The browser opens the URL as soon as it answers, as a user
-  clicking the printed URL at once would.
+  clicking the printed URL at once would. A long log's first frame is one of its first
+  frames (the viewer reads the rest after drawing it); **whole log** is the time until the
+  readout shows the log's last frame, which the viewer jumps to once the whole log is in.
 - **scrub**: the server-side time to apply a scrub to random frames
   (:func:`bpda_slam.viewer.testing.scrub_timings`, a headless protocol client).
 - **re-run**: a protocol client flips the tempering toggle ``rerun_delay`` seconds after its
@@ -44,6 +46,10 @@ CHROMIUM_FLAGS = (
 )
 VIEWPORT = {"width": 1280, "height": 800}
 READOUT = "#bpda-readout:has-text('frame')"
+LAST_FRAME_JS = (
+    "t => { const e = document.querySelector('#bpda-readout');"
+    " return e !== null && e.innerText.startsWith(t); }"
+)
 
 
 class BenchViewerError(RuntimeError):
@@ -85,10 +91,13 @@ def _view_command() -> list[str]:
     return [sys.executable, "-m", "bpda_slam.app.cli", "view"]
 
 
-def first_frame_times(log: Path, reps: int, chromium: str, timeout: float = 120.0) -> list[float]:
-    """Seconds from starting ``bpda-slam view LOG`` to the first frame shown, ``reps`` times
-    (module docstring)."""
-    out: list[float] = []
+def first_frame_times(
+    log: Path, reps: int, chromium: str, timeout: float = 120.0, last_frame: int | None = None
+) -> list[tuple[float, float | None]]:
+    """``(first frame, whole log)`` seconds from starting ``bpda-slam view LOG`` to the first
+    frame shown and to the readout showing frame ``last_frame``, ``reps`` times (module
+    docstring); the second is ``None`` without ``last_frame``."""
+    out: list[tuple[float, float | None]] = []
     with _playwright()() as p:
         for _ in range(reps):
             browser = p.chromium.launch(executable_path=chromium, args=list(CHROMIUM_FLAGS))
@@ -118,7 +127,14 @@ def first_frame_times(log: Path, reps: int, chromium: str, timeout: float = 120.
                     page = browser.new_page(viewport=VIEWPORT)
                     page.goto(url)
                     page.wait_for_selector(READOUT, timeout=timeout * 1e3)
-                    out.append(time.perf_counter() - t0)
+                    first = time.perf_counter() - t0
+                    whole = None
+                    if last_frame is not None:
+                        page.wait_for_function(
+                            LAST_FRAME_JS, arg=f"frame {last_frame} /", timeout=timeout * 1e3
+                        )
+                        whole = time.perf_counter() - t0
+                    out.append((first, whole))
                 finally:
                     proc.send_signal(signal.SIGTERM)
                     try:
@@ -138,6 +154,9 @@ def scrub_times(log: Path, n: int = 200, seed: int = 0) -> list[float]:
 
     handle = serve_log(log, port=0, block=False, announce=False, prewarm=False)
     try:
+        wait = getattr(handle.model, "wait_loaded", None)
+        if callable(wait) and not wait(600):
+            raise BenchViewerError(f"{log}: the viewer did not finish reading the log")
         frames = handle.model.num_frames()
         rng = random.Random(seed)
         return scrub_timings(handle, [rng.randrange(frames) for _ in range(n)])
@@ -203,8 +222,11 @@ def run_viewer_bench(
         "when": time.strftime("%FT%TZ", time.gmtime()),
     }
     if reps > 0:
-        first = first_frame_times(log, reps, find_chromium(chromium))
-        result["first_frame_s"] = [round(x, 3) for x in first]
+        last = frames - 1 if isinstance(frames, int) and frames > 0 else None
+        times = first_frame_times(log, reps, find_chromium(chromium), last_frame=last)
+        result["first_frame_s"] = [round(f, 3) for f, _ in times]
+        if last is not None:
+            result["whole_log_s"] = [round(w, 3) for _, w in times if w is not None]
     if scrubs > 0:
         ms = scrub_times(log, scrubs)
         result["scrub_ms"] = {
@@ -226,6 +248,12 @@ def format_result(result: dict[str, Any]) -> str:
         lines.append(
             f"  first frame after `bpda-slam view` (fresh process, fresh headless Chromium): "
             f"median {_pct(f, 0.5):.2f} s, max {max(f):.2f} s  ({', '.join(f'{x:.2f}' for x in f)})"
+        )
+    if result.get("whole_log_s"):
+        w = result["whole_log_s"]
+        lines.append(
+            f"  whole log in, its last frame shown: "
+            f"median {_pct(w, 0.5):.2f} s, max {max(w):.2f} s  ({', '.join(f'{x:.2f}' for x in w)})"
         )
     if "scrub_ms" in result:
         s = result["scrub_ms"]

@@ -1917,6 +1917,7 @@ class _Index:
         self.pose_msgs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.lm_msgs: dict[int, _LandmarkBlock] = {}
         self.data_end = False
+        self.stopped_at: int | None = None  # the scan stopped here at its frame limit
         self.damage: tuple[int, str] | None = None
         self.recovered = 0
         self.size = 0
@@ -1925,10 +1926,13 @@ class _Index:
 class _Scanner:
     """Walks the MCAP records of a (possibly cut) file once, filling an :class:`_Index`."""
 
-    def __init__(self, path: Path, buf: mmap.mmap | bytes, index: _Index) -> None:
+    def __init__(
+        self, path: Path, buf: mmap.mmap | bytes, index: _Index, frame_limit: int | None = None
+    ) -> None:
         self.path = path
         self.buf = buf
         self.ix = index
+        self.frame_limit = frame_limit
         self._topic_of: dict[int, str] = {}
 
     def run(self) -> None:
@@ -1956,6 +1960,10 @@ class _Scanner:
                 self._damage(pos, f"corrupt record ({exc})")
                 return
             pos = end
+            if self.frame_limit is not None and len(ix.timings) >= self.frame_limit:
+                if pos < size:
+                    ix.stopped_at = pos
+                return
         self._damage(size, "the file ends before the MCAP footer (writing was interrupted)")
 
     def _damage(self, offset: int, cause: str) -> None:
@@ -2384,15 +2392,21 @@ class RunLog:
     damage: :attr:`truncated` says where, and only frames whose last message (``/bpda/timings``)
     was read count.
 
+    ``max_frames`` reads only the start of the file, up to the chunk that completes that many
+    frames: a quick look at a long log (the viewer shows it while the whole file is read).
+    :attr:`partial` says whether the file goes on; a partial log has no summary or metrics.
+
     Use as a context manager or call :meth:`close` to release the file.
     """
 
     _CHECKPOINT_EVERY: Final = 32
     _CHUNK_CACHE: Final = 6
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, max_frames: int | None = None) -> None:
         self.path = Path(path)
         label = str(path)
+        if max_frames is not None and max_frames < 1:
+            raise ValueError(f"max_frames must be at least 1, got {max_frames}")
         try:
             self._fh: IO[bytes] = open(self.path, "rb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
@@ -2406,8 +2420,9 @@ class RunLog:
                 mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
             )
             ix = _Index()
-            _Scanner(self.path, self._buf, ix).run()
+            _Scanner(self.path, self._buf, ix, max_frames).run()
             self._ix = ix
+            self.partial = ix.stopped_at is not None
             self._build(label)
         except BaseException:
             self.close()
@@ -2822,7 +2837,7 @@ class RunLog:
         return self.num_frames
 
     def __repr__(self) -> str:
-        state = "complete" if self.complete else "incomplete"
+        state = "partial" if self.partial else "complete" if self.complete else "incomplete"
         return f"RunLog({str(self.path)!r}, {self.num_frames} frames, {self.strategy}, {state})"
 
 
@@ -2833,10 +2848,11 @@ def _maybe_json(text: str) -> Any:
         return text
 
 
-def open_log(path: str | os.PathLike[str]) -> RunLog:
+def open_log(path: str | os.PathLike[str], *, max_frames: int | None = None) -> RunLog:
     """Open a run log for random access by frame (DESIGN.md §6). Raises :class:`RunLogError`
-    for a file that is not one; a truncated file opens with :attr:`RunLog.truncated` set."""
-    return RunLog(path)
+    for a file that is not one; a truncated file opens with :attr:`RunLog.truncated` set.
+    ``max_frames`` reads only the file's first frames (:attr:`RunLog.partial`)."""
+    return RunLog(path, max_frames=max_frames)
 
 
 def summarize_log(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -747,6 +747,34 @@ def test_cut_copies_are_readable_up_to_the_damage(
     assert previous > 0.9 * log.num_frames
 
 
+def test_max_frames_reads_the_start_of_the_file(logged: Logged, log: rl.RunLog) -> None:
+    """``max_frames`` (what the viewer shows while it reads a long log) stops at the chunk
+    that completes that many frames; those frames are exactly the whole log's."""
+    with open_log(logged.path, max_frames=50) as head:
+        assert head.partial and not head.complete and head.truncated is None
+        assert head.metrics is None and head.summary is None
+        assert 50 <= head.num_frames < log.num_frames
+        assert head.file_size == log.file_size
+        np.testing.assert_array_equal(
+            head.online_trajectory, log.online_trajectory[: head.num_frames]
+        )
+        for t in (0, head.num_frames // 2, head.num_frames - 1):
+            assert_state_matches(
+                head.state_at(t), logged.recorder, logged.dataset, head.pose_tolerance
+            )
+            # repr: the records hold arrays and NaN (a "new" hypothesis has no D2)
+            assert repr(head.associations_at(t)) == repr(log.associations_at(t))
+            assert repr(head.detections_at(t)) == repr(log.detections_at(t))
+        assert head.ambiguous_frames == [f for f in log.ambiguous_frames if f < head.num_frames]
+        assert "partial" in repr(head)
+    with open_log(logged.path, max_frames=10 * log.num_frames) as all_of_it:
+        assert not all_of_it.partial and all_of_it.complete
+        assert all_of_it.num_frames == log.num_frames
+    assert not log.partial
+    with pytest.raises(ValueError, match="max_frames"):
+        open_log(logged.path, max_frames=0)
+
+
 def test_corrupted_chunk_stops_the_reading_there(
     logged: Logged, log: rl.RunLog, tmp_path: Path
 ) -> None:

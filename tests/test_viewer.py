@@ -117,6 +117,54 @@ def _session(handle: ViewerHandle, n: int = 1) -> Any:
 # ----------------------------------------------------------------------------- models
 
 
+def test_a_long_log_shows_its_first_frames_at_once_then_the_whole_log(
+    run: dict[str, Any], log_model: LogRun
+) -> None:
+    """The first frames are read before ``LogRun`` returns; the rest on :meth:`read_now`
+    (or after ``defer`` s). The model then grows like a live run and finishes."""
+    seen: list[int] = []
+    m = LogRun(run["path"], defer=600.0, prefix_frames=20)
+    try:
+        m.listeners.append(lambda: seen.append(m.num_frames()))
+        assert m.loading and not m.finished
+        assert 20 <= m.num_frames() < 80 and m.total_frames == 80  # the run's data set length
+        assert len(m.inputs) == m.num_frames() and m.metrics is None
+        head = m.num_frames()
+        early = m.frame_view(head - 1)
+        time.sleep(0.3)
+        assert m.loading, "the rest was read before read_now() or the deferral"
+        assert m.wait_loaded(60)
+        assert not m.loading and m.finished and m.load_error is None
+        assert m.num_frames() == m.total_frames == 80 and seen and seen[0] == 80
+        assert len(m.inputs) == 80
+        gt = m.inputs.ground_truth_positions()
+        assert gt is not None and len(gt) == 80
+        late = m.frame_view(head - 1)
+        np.testing.assert_array_equal(early.trajectory_positions, late.trajectory_positions)
+        assert set(early.landmarks) == set(late.landmarks)
+        assert m.wait_indexed(60) and m.ambiguous_frames() == log_model.ambiguous_frames()
+        assert m.metrics is not None and m.metrics == log_model.metrics
+    finally:
+        m.close()
+
+
+def test_a_log_that_goes_missing_while_it_is_read_keeps_its_first_frames(
+    run: dict[str, Any], tmp_path: Path
+) -> None:
+    copy = tmp_path / "moved.mcap"
+    copy.write_bytes(Path(run["path"]).read_bytes())
+    m = LogRun(copy, defer=600.0, prefix_frames=20)
+    try:
+        head = m.num_frames()
+        copy.unlink()
+        assert m.wait_loaded(30)
+        assert m.finished and not m.loading and m.num_frames() == m.total_frames == head
+        assert m.load_error is not None and "moved.mcap" in m.load_error
+        assert m.frame_view(head - 1).shown == head - 1
+    finally:
+        m.close()
+
+
 def test_live_and_log_models_agree(run: dict[str, Any], log_model: LogRun) -> None:
     live: LiveRun = run["live"]
     assert live.finished and live.num_frames() == log_model.num_frames() == 80
@@ -642,6 +690,56 @@ def test_demo_streams_live_then_stays_open() -> None:
         handle.stop()
 
 
+def test_the_viewer_shows_the_last_frame_once_the_whole_log_is_in(
+    run: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A session opened while the log is read shows its first frames' last one, then the
+    log's last frame; the status says what is going on."""
+    import bpda_slam.viewer.model as viewer_model
+
+    monkeypatch.setattr(viewer_model, "PREFIX_FRAMES", 20)
+    handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=False)
+    try:
+        with ProtocolClient(handle.port) as c:
+            assert handle.model.loading
+            s = handle.app.wait_for_clients(1)[-1]
+            c.html_containing(f"<b>frame {handle.model.num_frames() - 1}</b> / 79", timeout=20)
+            assert s.ready.wait(30)  # the first frame triggers the read (1 s later)
+            c.html_containing("<b>frame 79</b> / 79", timeout=30)
+            c.html_containing("80 frames, finished", timeout=30)
+            assert handle.app.base_variant.status == "finished"
+            assert not s.errors
+    finally:
+        handle.stop()
+
+
+def test_a_user_who_scrubbed_while_the_log_is_read_stays_where_they_went(
+    run: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import bpda_slam.viewer.app as viewer_app
+    import bpda_slam.viewer.model as viewer_model
+
+    monkeypatch.setattr(viewer_model, "PREFIX_FRAMES", 20)
+    monkeypatch.setattr(viewer_app, "READ_AFTER_FIRST_FRAME_S", 600.0)
+    monkeypatch.setattr(viewer_app, "READ_DEFER_S", 600.0)
+    handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=False)
+    try:
+        with ProtocolClient(handle.port) as c:
+            s = _session(handle)
+            c.html_containing("reading the log:", timeout=20)
+            c.set_value(c.element("Frame"), 3)
+            c.html_containing("<b>frame 3</b>", timeout=20)
+            assert handle.model.loading
+            assert handle.model.wait_loaded(60)
+            c.html_containing("80 frames, finished", timeout=30)
+            assert s.worker.idle(30) and s._frame() == 3
+            c.set_value(c.element("Frame"), 70)  # the rest of the log is there now
+            c.html_containing("<b>frame 70</b>", timeout=20)
+            assert not s.errors
+    finally:
+        handle.stop()
+
+
 def test_serve_log_rejects_a_file_that_is_not_a_log(tmp_path: Path) -> None:
     bad = tmp_path / "x.mcap"
     bad.write_bytes(b"not mcap")
@@ -653,12 +751,20 @@ def test_serve_log_rejects_a_file_that_is_not_a_log(tmp_path: Path) -> None:
 
 
 def test_a_browser_that_connects_before_the_log_is_open_gets_its_session(
-    run: dict[str, Any],
+    run: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """``bpda-slam view`` starts the server before it opens the log (docs/viewer.md): a
-    browser already connected sees the "opening" notice, then its own session."""
+    browser already connected sees the "opening" notice, then its own session. (Opening
+    takes milliseconds here; a slow disk is stood in for by a pause before it.)"""
+    import bpda_slam.viewer.app as viewer_app
     from bpda_slam.viewer.server import start_server
 
+    class SlowLogRun(LogRun):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            time.sleep(0.5)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(viewer_app, "LogRun", SlowLogRun)
     server = start_server("127.0.0.1", 0, "bpda-slam · test")
     handle = None
     try:

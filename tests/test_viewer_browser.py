@@ -327,7 +327,10 @@ def test_bench_viewer_measures_a_log(small_log: Path, tmp_path: Path) -> None:
     result = json.loads(out.read_text())
     assert result["frames"] == 60
     assert len(result["first_frame_s"]) == 1 and 0 < result["first_frame_s"][0] < 60
+    assert len(result["whole_log_s"]) == 1
+    assert result["first_frame_s"][0] <= result["whole_log_s"][0] < 60
     assert result["scrub_ms"]["n"] == 20 and 0 < result["scrub_ms"]["p95"] < 1000
     assert len(result["rerun_s"]) == 1 and 0 < result["rerun_s"][0] < 120
     assert "first frame after `bpda-slam view`" in res.stdout
+    assert "whole log in, its last frame shown" in res.stdout
     _record_timing("bench_first_frame_s", result["first_frame_s"][0])

@@ -87,6 +87,11 @@ MAX_LIST = 400
 """At most this many entries in the list of ambiguous decisions."""
 AFTER_FIRST_FRAME_S = 3.0
 """A session builds what the first frame does not need this long after drawing it."""
+READ_AFTER_FIRST_FRAME_S = 1.0
+"""A long log's first frames are shown at once; the rest is read this long after the first
+frame is drawn (reading competes with the browser for the CPU and the server's GIL)."""
+READ_DEFER_S = 5.0
+"""...or this long after the log was opened, when no browser has drawn a frame by then."""
 
 
 # ----------------------------------------------------------------------------- session
@@ -119,7 +124,11 @@ class ClientSession:
         self.ready = threading.Event()
         """Set once everything is built (the first frame, then :meth:`_after_first_frame`)."""
         model = self.variant.model
-        self.follow = not model.finished
+        loading = bool(getattr(model, "loading", False))
+        self.follow = not model.finished and not loading
+        self._reframe = loading
+        """Frame the camera and the ground truth again once the whole log is read, and show
+        its last frame unless the user went elsewhere."""
         inputs = model.inputs
         self.layers = SceneLayers(
             client.scene,
@@ -139,7 +148,8 @@ class ClientSession:
             name=f"bpda-render-{client.client_id}",
         )
         n = model.num_frames()
-        start = (n - 1 if n else 0) if (model.finished or self.follow) else 0
+        start = (n - 1 if n else 0) if (model.finished or self.follow or loading) else 0
+        self._start_frame = start
         self._goto(start)
         # The ground truth, slider marks, lists and plots follow the first frame
         # (:meth:`_after_first_frame`): the browser shows the frame before it works through them.
@@ -177,7 +187,7 @@ class ClientSession:
         self.follow_box = gui.add_checkbox(
             "Follow live",
             self.follow,
-            visible=not model.finished,
+            visible=self.follow,
             hint="Keep showing the newest frame while the run streams in",
         )
         self.readout = gui.add_html("")
@@ -497,6 +507,11 @@ class ClientSession:
             self.render_ms.append(1e3 * (time.perf_counter() - t0))
         if self._first_draw_at is None:
             self._first_draw_at = time.monotonic()
+            read_now = getattr(model, "read_now", None)
+            if callable(read_now):  # a long log: the rest waits for the first frame
+                t = threading.Timer(READ_AFTER_FIRST_FRAME_S, read_now)
+                t.daemon = True
+                t.start()
             timer = threading.Timer(
                 AFTER_FIRST_FRAME_S, lambda: self.worker.post(self._after_first_frame)
             )
@@ -630,9 +645,11 @@ class ClientSession:
             state = f"failed: {v.error}"
         elif v.status == "queued":
             state = "waiting for a worker…"
+        elif getattr(m, "loading", False):
+            state = f"reading the log: {m.num_frames()} of {m.total_frames} frames so far…"
         else:
             state = f"running: {m.num_frames()} / {m.total_frames} frames"
-        trunc = getattr(m, "truncated", None)
+        trunc = getattr(m, "truncated", None) or getattr(m, "load_error", None)
         warn = f'<div style="color:#c0392b">{trunc}</div>' if trunc else ""
         return f'<div id="bpda-status" style="font-size:0.85em">{what} · {state}</div>{warn}'
 
@@ -661,6 +678,16 @@ class ClientSession:
         )
         if seen != self._seen:
             self._seen = seen
+            if self._reframe and model.finished and self.variant is self.app.base_variant:
+                self._reframe = False
+                self._set_camera()
+                if self._frame() == self._start_frame and model.num_frames():
+                    self._goto(model.num_frames() - 1)
+                if self._tabs_built:
+                    inputs = model.inputs
+                    self.layers.set_ground_truth(
+                        inputs.ground_truth_positions(), inputs.ground_truth_landmarks
+                    )
             if self.follow and model.num_frames():
                 head = model.num_frames() - 1
                 if head != self._frame():
@@ -684,7 +711,7 @@ class ClientSession:
         if force or key != self._marks_key:
             self._marks_key = key
             self._set_marks(slider_marks(total, events))
-        self.follow_box.visible = not model.finished
+        self.follow_box.visible = not model.finished and not getattr(model, "loading", False)
         if model.finished and self.follow:
             self.follow = False
             self.follow_box.value = False
@@ -783,6 +810,8 @@ def _metric(v: Any) -> str:
 
 def _pending_text(model: RunModel) -> str:
     """What a metrics cell says while a run has no metrics."""
+    if getattr(model, "loading", False):
+        return "reading…"
     if not model.finished:
         return "running…"
     if getattr(model, "index_progress", 1.0) < 1.0:
@@ -1031,12 +1060,19 @@ def serve_log(
             announce_url(server, str(path))
     notice = show_notice(server, f"opening {Path(path).name}…")
     try:
-        model = LogRun(path)
+        model = LogRun(path, defer=READ_DEFER_S)
     except BaseException:
         server.stop()
         raise
     notice.remove()
     app = ViewerApp(model, source=str(path), prewarm=prewarm, server=server)
+
+    def loaded() -> None:  # the whole log is in (LogRun reads it in the background)
+        if model.finished and app.base_variant.status == "running":
+            app.base_variant.status = "finished"
+
+    model.listeners.append(loaded)
+    loaded()
     handle = ViewerHandle(app)
     if block:
         handle.wait()

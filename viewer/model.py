@@ -893,11 +893,18 @@ def _T_from_pose7(p: np.ndarray) -> np.ndarray:
 
 
 class LogInputs:
-    """:class:`RunInputs` read from a run log (which is also the run's scenario file)."""
+    """:class:`RunInputs` read from a run log (which is also the run's scenario file).
+
+    While :class:`LogRun` reads a long log, these hold its first frames; :meth:`reset` moves
+    them to the whole log."""
 
     def __init__(self, log: Any, lock: threading.RLock) -> None:
-        self._log = log
         self._lock = lock
+        self.reset(log)
+
+    def reset(self, log: Any) -> None:
+        """Read from ``log`` from now on (call with the lock held)."""
+        self._log = log
         self.class_names = tuple(log.class_names)
         self.ground_truth_landmarks = log.ground_truth_landmarks
         self.sensor = _log_sensor(log)
@@ -941,6 +948,14 @@ def _log_ground_truth(log: Any) -> np.ndarray | None:
     return _T_from_pose7(np.array([np.asarray(gt[t], dtype=float)[:7] for t in range(n)]))
 
 
+def _expected_frames(log: Any) -> int:
+    """Frames the run that wrote ``log`` meant to process (its data set's length), or 0."""
+    try:
+        return max(0, int(log.run_metadata.get("frames_in_dataset", 0)))
+    except (AttributeError, TypeError, ValueError):
+        return 0
+
+
 def _log_sensor(log: Any) -> SensorModel | None:
     sensor = getattr(log, "sensor", None)
     if isinstance(sensor, SensorModel):
@@ -963,6 +978,8 @@ def _log_sensor(log: Any) -> SensorModel | None:
         return None
 
 
+PREFIX_FRAMES = 100
+"""Frames of a log read before :class:`LogRun` returns (the rest is read in the background)."""
 SCAN_BACKOFF_S = 0.2
 """The background index scan pauses between frames while frames were drawn this recently."""
 COUNT_SAMPLES = 400
@@ -972,17 +989,32 @@ COUNT_SAMPLES = 400
 class LogRun:
     """:class:`RunModel` over a run log (:func:`bpda_slam.datasets.runlog.open_log`).
 
-    Opening is quick; a background thread then reads every frame's association records once
-    to fill the :class:`RunIndex` (``index_progress`` goes from 0 to 1) and samples landmark
-    counts for the plots. All access to the log goes through one lock (the reader's chunk
-    cache is not thread-safe).
+    Opening takes a few milliseconds whatever the log's length: the log's first
+    :data:`PREFIX_FRAMES` frames are read and can be drawn at once, and a background thread
+    reads the whole file (``loading`` is true until then; the model grows like a live run,
+    ``finished`` turning true when the whole log is in). The same thread then reads every
+    frame's association records once to fill the :class:`RunIndex` (``index_progress`` goes
+    from 0 to 1) and samples landmark counts for the plots. All access to the log goes through
+    one lock (the reader's chunk cache is not thread-safe).
+
+    ``background=False`` reads everything before returning. ``defer`` seconds: wait that long
+    (or for :meth:`read_now`) before reading the rest, so that drawing the first frame does not
+    compete with it for the CPU.
     """
 
-    def __init__(self, path: str | Path, *, background: bool = True) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        background: bool = True,
+        defer: float = 0.0,
+        prefix_frames: int | None = None,
+    ) -> None:
         from bpda_slam.datasets.runlog import open_log
 
         self.path = Path(path)
-        self._log = open_log(self.path)
+        first = prefix_frames if prefix_frames is not None else PREFIX_FRAMES
+        self._log = open_log(self.path, max_frames=first if background else None)
         self._lock = threading.RLock()
         log = self._log
         self.label = f"{log.strategy or 'run'} on {log.dataset_name or self.path.stem}"
@@ -991,27 +1023,93 @@ class LogRun:
         self.strategy = str(log.strategy)
         self.inputs = LogInputs(log, self._lock)
         self.index = _new_index(self.config)
-        self.truncated: str | None = getattr(log, "truncated", None)
-        self._metrics: dict[str, Any] | None = log.metrics
-        self._n = int(log.num_frames)
         self._views: OrderedDict[int, FrameView] = OrderedDict()
         self._version = 0
         self._count_frames = np.zeros(0)
         self._confirmed = np.zeros(0)
         self._tentative = np.zeros(0)
-        self._online = np.asarray(log.online_trajectory)[:, :3, 3] if self._n else np.zeros((0, 3))
         self.index_progress = 0.0
+        self.load_error: str | None = None
+        """Why the whole log could not be read (its first frames stay shown), or ``None``."""
+        self._expected = _expected_frames(log)
+        self._adopt(log)
         self._last_access = 0.0
         self.listeners: list[Callable[[], None]] = []
         self._closed = False
+        self._go = threading.Event()
+        self._loaded = threading.Event()
+        self._defer = float(defer)
         self._thread: threading.Thread | None = None
+        if not self.loading:
+            self._loaded.set()
         if background:
             self._thread = threading.Thread(
-                target=self._scan, name="bpda-logrun-index", daemon=True
+                target=self._background, name="bpda-logrun-index", daemon=True
             )
             self._thread.start()
         else:
             self._scan()
+
+    def _adopt(self, log: Any) -> None:
+        """Take ``log``'s frames, metrics and online trajectory (lock held or not yet shared)."""
+        self._log = log
+        self.loading = bool(getattr(log, "partial", False))
+        self.truncated: str | None = getattr(log, "truncated", None)
+        self._metrics: dict[str, Any] | None = log.metrics
+        self._n = int(log.num_frames)
+        self._online = np.asarray(log.online_trajectory)[:, :3, 3] if self._n else np.zeros((0, 3))
+
+    def _load_whole(self) -> bool:
+        """Replace the first frames by the whole log; ``False`` when that failed."""
+        from bpda_slam.datasets.runlog import open_log
+
+        try:
+            whole = open_log(self.path)
+        except Exception as exc:  # the first frames stay usable; say why the rest is missing
+            self.load_error = f"{self.path}: reading the whole log failed: {exc}"
+            with self._lock:
+                self.loading = False
+                self._expected = self._n
+            return False
+        with self._lock:
+            if self._closed:
+                whole.close()
+                return False
+            first = self._log
+            self._adopt(whole)
+            self.inputs.reset(whole)
+            self._views.clear()
+            self._expected = self._n
+            first.close()
+        self._notify()
+        return True
+
+    def read_now(self) -> None:
+        """Start reading the whole log now instead of after ``defer`` seconds (the viewer
+        calls this once its first frame is drawn)."""
+        self._go.set()
+
+    def wait_loaded(self, timeout: float | None = None) -> bool:
+        """Read the whole log now and block until it is in (``finished``); ``False`` on
+        timeout. Reading can fail: see :attr:`load_error`."""
+        self.read_now()
+        return self._loaded.wait(timeout)
+
+    def _background(self) -> None:
+        if self.loading and self._defer > 0:
+            self._go.wait(self._defer)
+        try:
+            if self.loading and not self._load_whole():
+                self._notify()
+                return
+        finally:
+            self._loaded.set()
+        self._scan()
+
+    def _notify(self) -> None:
+        self._version += 1
+        for fn in list(self.listeners):
+            fn()
 
     # -- background indexing ----------------------------------------------------------------
 
@@ -1052,9 +1150,7 @@ class LogRun:
             if self._metrics is None:
                 self._metrics = self._compute_metrics(rows)
         finally:
-            self._version += 1
-            for fn in list(self.listeners):
-                fn()
+            self._notify()
 
     def _compute_metrics(self, rows: list[tuple[Any, ...]]) -> dict[str, Any] | None:
         """Metrics of a log written without them (DESIGN.md §5), from its converged result."""
@@ -1077,11 +1173,12 @@ class LogRun:
 
     @property
     def total_frames(self) -> int:
-        return self._n
+        """The log's frames (while it is read: the frames its run meant to process)."""
+        return max(self._n, self._expected) if self.loading else self._n
 
     @property
     def finished(self) -> bool:
-        return True
+        return not self.loading
 
     @property
     def version(self) -> int:
@@ -1162,6 +1259,7 @@ class LogRun:
 
     def close(self) -> None:
         self._closed = True
+        self._go.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(5.0)
         with self._lock:
