@@ -335,3 +335,33 @@ def test_relative_pose_uncertainty_widens_only_old_landmarks(small) -> None:
     )
     out = run(small, cfg)
     assert out.metrics["association_accuracy"] > 0.9
+
+
+def test_run_collects_garbage_less_often_and_restores_the_thresholds(small) -> None:
+    """``run`` raises the collector's first threshold while it runs (app.run._long_lived_heap)
+    and restores the caller's thresholds afterwards, also after overlapping runs."""
+    import gc
+
+    from bpda_slam.app import run as run_module
+
+    before = gc.get_threshold()
+    seen: list[tuple[int, int, int]] = []
+
+    class Probe:
+        def on_start(self, dataset, config) -> None:
+            seen.append(gc.get_threshold())
+
+        def on_step(self, result) -> None:
+            pass
+
+        def on_finish(self, summary) -> None:
+            pass
+
+    try:
+        with run_module._long_lived_heap():  # an overlapping run
+            run(small, build_config(), [Probe()])
+            assert gc.get_threshold()[0] == max(run_module.RUN_GC_THRESHOLD0, before[0])
+        assert seen[0][0] == max(run_module.RUN_GC_THRESHOLD0, before[0])
+        assert seen[0][1:] == before[1:]
+    finally:
+        assert gc.get_threshold() == before
