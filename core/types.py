@@ -16,6 +16,9 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+_I3 = np.eye(3)
+_I3.setflags(write=False)
+
 
 class TypesError(ValueError):
     """A value handed to a core type has the wrong shape or is not finite."""
@@ -109,7 +112,12 @@ class Odometry:
     def __post_init__(self) -> None:
         T = _as_array(self.T_prev_curr, (4, 4), "odometry.delta")
         R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6:
+        # np.allclose(R R^T, I, atol=1e-6) written out (its rtol 1e-5 included): a third of
+        # the cost of building a simulated frame went into np.allclose's generality
+        if (
+            not (np.abs(R @ R.T - _I3) <= 1e-6 + 1e-5 * _I3).all()
+            or abs(np.linalg.det(R) - 1) > 1e-6
+        ):
             raise TypesError("odometry.delta: rotation is not orthonormal")
         cov = _as_array(self.covariance, (6, 6), "odometry.covariance")
         if not is_spd(cov):
@@ -207,20 +215,24 @@ class Detection:
             raise AssertionError("the batch failed a check that no single detection fails")
         sym = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
         norm = probs / probs.sum(axis=1, keepdims=True) if n else probs
+        gts = [-1] * n if gt_landmarks is None else np.asarray(gt_landmarks).tolist()
+        score_list = [None] * n if scores is None else np.asarray(scores, dtype=float).tolist()
+        flag = bool(has_gt)
+        new = object.__new__
         out = []
-        for i in range(n):
-            d = object.__new__(cls)
-            g = None if gt_landmarks is None or gt_landmarks[i] < 0 else int(gt_landmarks[i])
-            for name, value in (
-                ("position", pos[i]),
-                ("covariance", sym[i]),
-                ("class_probs", norm[i]),
-                ("score", None if scores is None else float(scores[i])),
-                ("gt_landmark", g),
-                ("has_gt", bool(has_gt)),
-                ("source_index", None),
-            ):
-                object.__setattr__(d, name, value)
+        # the fields go straight into each instance's __dict__ (what object.__setattr__ on a
+        # frozen dataclass does, one call per detection instead of one per field)
+        for p, c, q, score, g in zip(pos, sym, norm, score_list, gts, strict=True):
+            d = new(cls)
+            d.__dict__.update(
+                position=p,
+                covariance=c,
+                class_probs=q,
+                score=score,
+                gt_landmark=None if g < 0 else int(g),
+                has_gt=flag,
+                source_index=None,
+            )
             out.append(d)
         return tuple(out)
 
