@@ -72,7 +72,9 @@ from .factors import (
     DetectionFactor,
     FactorError,
     MaxMixtureFactor,
+    detection_table,
     linearize_detections,
+    linearize_table,
 )
 from .types import Odometry
 
@@ -565,7 +567,7 @@ class Backend:
     def _batch_iterations(self) -> int:
         """Gauss-Newton on the whole graph, outside iSAM2: per iteration the odometry and
         prior factors linearised by GTSAM, the semantic factors by
-        :func:`.linearize_detections` (bare Jacobian factors), one multifrontal solve, one
+        :func:`.linearize_table` (bare Jacobian factors), one multifrontal solve, one
         retraction. The same steps as rebuilding iSAM2 at every iteration (each rebuild is
         a batch solve of the same linear system) without building an iSAM2 or wrapping a
         factor for it: the final iterations took ~1 s of a 1,200-frame ``sim:office`` run
@@ -578,13 +580,14 @@ class Backend:
         for entry in self._entries.values():
             if entry.semantic is None and entry.factor is not None:
                 others.add(entry.factor)
-        factors = [e.semantic.factor for e in semantic]
+        table = detection_table([e.semantic.factor for e in semantic]) if semantic else None
         prev = _arrays(est)
         used = self.final_max_iterations
         for it in range(1, self.final_max_iterations + 1):
             linear = others.linearize(est)
-            for lin in linearize_detections(factors, est, containers=False):
-                linear.add(lin.factor)
+            if table is not None:  # the table does not depend on the estimate: built once
+                for lin in linearize_table(table, est, containers=False):
+                    linear.add(lin.factor)
             est = est.retract(linear.optimize())
             cur = _arrays(est)
             change = _max_change(prev, cur)

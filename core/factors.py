@@ -529,24 +529,29 @@ class LinearizedMixture(NamedTuple):
 _BATCH_MIN = 8  # below this many factors the per-factor path is faster
 
 
-def linearize_detections(
-    factors: Sequence[DetectionFactor], values: gtsam.Values, *, containers: bool = True
-) -> list[LinearizedMixture]:
-    """:meth:`MaxMixtureFactor.linearize` of the states of many ``factors`` at one ``values``
-    without building the states, the arithmetic vectorised over every component of every
-    factor; only the GTSAM factors are built one by one. The components' whitening and
-    constants come from each detection's factorised covariance (the null component's
-    ``R * s**2`` has ``W / s`` and ``0.5 log det`` larger by ``3 log s``). Equal to the
-    per-state path to rounding. What each back-end update's pending factors and
-    :meth:`.Backend.finalize` use.
+class DetectionTable(NamedTuple):
+    """What :func:`linearize_table` needs of many :class:`DetectionFactor` s, flattened over
+    their components (it does not depend on the linearisation point): per component ``W``
+    (C, 6) the lower-triangular whitening entries ``(w00, w10, w11, w20, w21, w22)``, ``c``
+    (C,) the constant ``c_k``, ``extra`` (C,) ``sqrt(2 (c_k - c_min))`` and ``ckeys`` its
+    landmark key; per factor ``sizes`` its number of components, ``xkeys`` the pose key,
+    ``z_rows`` (n, 3) the measurement and ``decouple`` the pose flag."""
 
-    With ``containers=False`` each result's ``factor`` is the bare ``gtsam.JacobianFactor``
-    (for a linear solve of its own, :meth:`.Backend.finalize`), not wrapped for iSAM2."""
+    sizes: list[int]
+    W: np.ndarray
+    c: np.ndarray
+    extra: np.ndarray
+    ckeys: list[int]
+    xkeys: list[int]
+    z_rows: np.ndarray
+    decouple: list[bool]
+
+
+def detection_table(factors: Sequence[DetectionFactor]) -> DetectionTable:
+    """The :class:`DetectionTable` of ``factors`` (at least one): the components' whitening
+    and constants come from each detection's factorised covariance (the null component's
+    ``R * s**2`` has ``W / s`` and ``0.5 log det`` larger by ``3 log s``)."""
     n = len(factors)
-    if n == 0:
-        return []
-    if n < _BATCH_MIN and containers:
-        return [f.state.linearize(values) for f in factors]
     sizes = [len(f._cweights) for f in factors]
     fidx = np.repeat(np.arange(n), sizes)
     scale = np.fromiter(
@@ -557,7 +562,7 @@ def linearize_detections(
     c = np.array([f._half_logdet for f in factors])[fidx] + 3.0 * np.log(scale) - np.log(weights)
     starts = np.cumsum([0, *sizes[:-1]])
     extra = np.sqrt(2.0 * (c - np.minimum.reduceat(c, starts)[fidx]))
-    return _linearize_table(
+    return DetectionTable(
         sizes,
         W,
         c,
@@ -566,28 +571,35 @@ def linearize_detections(
         [f.xkey for f in factors],
         np.array([f._z_tuple for f in factors]),
         [f.decouple_pose for f in factors],
-        values,
-        containers,
     )
 
 
-def _linearize_table(
-    sizes: list[int],
-    Wc: np.ndarray,
-    cc: np.ndarray,
-    extra: np.ndarray,
-    ckeys: list[int],
-    xkeys: list[int],
-    z_rows: np.ndarray,
-    decouple: list[bool],
-    values: gtsam.Values,
-    containers: bool = True,
+def linearize_detections(
+    factors: Sequence[DetectionFactor], values: gtsam.Values, *, containers: bool = True
 ) -> list[LinearizedMixture]:
-    """The vectorised linearisation of ``len(sizes)`` factors with ``sizes[i]`` components
-    each: per component ``Wc`` (C, 6) the lower-triangular whitening entries
-    ``(w00, w10, w11, w20, w21, w22)``, ``cc`` (C,) the constant ``c_k``, ``extra`` (C,)
-    ``sqrt(2 (c_k - c_min))`` and ``ckeys`` its landmark key; per factor ``xkeys`` the pose
-    key, ``z_rows`` (n, 3) the measurement and ``decouple`` the pose flag."""
+    """:meth:`MaxMixtureFactor.linearize` of the states of many ``factors`` at one ``values``
+    without building the states, the arithmetic vectorised over every component of every
+    factor (:func:`detection_table`, :func:`linearize_table`); only the GTSAM factors are
+    built one by one. Equal to the per-state path to rounding. What each back-end update's
+    pending factors use; :meth:`.Backend.finalize` keeps the table over its iterations.
+
+    With ``containers=False`` each result's ``factor`` is the bare ``gtsam.JacobianFactor``
+    (for a linear solve of its own, :meth:`.Backend.finalize`), not wrapped for iSAM2."""
+    n = len(factors)
+    if n == 0:
+        return []
+    if n < _BATCH_MIN and containers:
+        return [f.state.linearize(values) for f in factors]
+    return linearize_table(detection_table(factors), values, containers)
+
+
+def linearize_table(
+    table: DetectionTable, values: gtsam.Values, containers: bool = True
+) -> list[LinearizedMixture]:
+    """The vectorised linearisation at ``values`` of the ``len(table.sizes)`` factors of
+    ``table``: each factor's winner (its first component of smallest cost), its whitened
+    residual and Jacobians (as :meth:`MaxMixtureFactor.linearize`), one GTSAM factor each."""
+    sizes, Wc, cc, extra, ckeys, xkeys, z_rows, decouple = table
     n = len(sizes)
     fidx = np.repeat(np.arange(n), sizes)
     # one matrix per distinct pose, one point per distinct landmark
@@ -656,16 +668,18 @@ def _linearize_table(
     )
     rhs = np.stack([-a[win], -b[win], -d[win], -extra[win]], axis=1)
     out: list[LinearizedMixture] = []
-    for i, xkey in enumerate(xkeys):
-        lkey = ckeys[win[i]]
-        if decouple[i]:
+    lkeys = [ckeys[k] for k in win.tolist()]
+    jacobian, container = gtsam.JacobianFactor, gtsam.LinearContainerFactor
+    for xkey, lkey, Jx, Jl, r, dec, k in zip(
+        xkeys, lkeys, J_pose, J_point, rhs, decouple, k_local, strict=True
+    ):
+        if dec:
             keys: tuple[int, ...] = (lkey,)
-            jf = gtsam.JacobianFactor(lkey, J_point[i], rhs[i], _UNIT4)
+            jf = jacobian(lkey, Jl, r, _UNIT4)
         else:
             keys = (xkey, lkey)
-            jf = gtsam.JacobianFactor(xkey, J_pose[i], lkey, J_point[i], rhs[i], _UNIT4)
-        lin = gtsam.LinearContainerFactor(jf, values) if containers else jf
-        out.append(LinearizedMixture(lin, keys, k_local[i]))
+            jf = jacobian(xkey, Jx, lkey, Jl, r, _UNIT4)
+        out.append(LinearizedMixture(container(jf, values) if containers else jf, keys, k))
     return out
 
 
