@@ -148,7 +148,11 @@ class SpatialIndex:
                 ids.append(found[act])
         if self._pending:
             pend = np.fromiter(self._pending, dtype=np.int64, count=len(self._pending))
-            d2 = np.sum((self._points[pend][None, :, :] - centers[:, None, :]) ** 2, axis=2)
+            # (D, P) squared distances, one coordinate at a time: the same sums in the same
+            # order as summing a (D, P, 3) array over its last axis, a third of the time
+            P = self._points[pend].T
+            dx, dy, dz = (P[i][None, :] - centers[:, i, None] for i in range(3))
+            d2 = dx * dx + dy * dy + dz * dz
             d, k = np.nonzero(d2 <= (radii[:, None] ** 2))
             dets.append(d)
             ids.append(pend[k])
