@@ -30,6 +30,8 @@ METRIC_ROWS = [
     ("duplicate_landmarks", "duplicates"),
     ("association_accuracy", "association accuracy"),
     ("ari", "ARI"),
+    ("landmark_f1_aligned", "landmark F1 (map SE(3)-aligned)"),
+    ("association_accuracy_aligned", "association accuracy (map aligned)"),
     ("frames", "frames"),
     ("detections", "detections"),
     ("skipped_detections", "skipped detections"),

@@ -13,6 +13,9 @@ docstrings here say the same in terms of the code.
   F1, mean position error, class accuracy and duplicates.
 - Associations: per-detection accuracy through that matching, and the adjusted Rand index of
   the clustering of detections against ground-truth ids (which needs no matching).
+- The same landmark F1, duplicates and association accuracy with the map first moved by the
+  trajectory's SE(3) alignment (``*_aligned``; an addition to DESIGN.md §5, as the aligned
+  ATE is for the trajectory).
 - Timing: p50/p95 of per-frame front-end and back-end milliseconds, frames per second.
 
 Conventions: poses are ``T_world_body`` 4x4 matrices, one per frame, estimated and ground truth
@@ -67,6 +70,9 @@ METRIC_KEYS: tuple[str, ...] = (
     "landmark_f1_class_aware",
     "landmark_position_error",
     "landmark_class_accuracy",
+    "landmark_f1_aligned",
+    "duplicate_landmarks_aligned",
+    "association_accuracy_aligned",
     "trajectory",
 )
 """The keys of :func:`evaluate`'s dictionary, in order."""
@@ -577,6 +583,11 @@ def evaluate(
     milliseconds; the wall-clock ``runtime_s``; the count of malformed detections dropped.
     ``trajectory_label`` names the trajectory evaluated (the export holds the converged one).
 
+    The ``*_aligned`` landmark metrics match the landmarks after moving them by the rigid
+    transform that aligns the trajectory (:func:`align_se3`, as for ``ate_rmse_aligned``): a
+    map that is right but turned as a whole (a heading error about the start, which nothing
+    but absolute heading could remove) scores as right there; they need ``gt_T`` too.
+
     Missing ground truth gives ``None``: no ``gt_T`` -> ATE and RPE; no ground-truth landmarks
     -> landmark metrics and association accuracy (which needs the matching); no
     ``detection_gt`` -> association accuracy and ARI. RPE is ``None`` for a single frame.
@@ -586,11 +597,13 @@ def evaluate(
     frames = int(P.shape[0])
 
     ate = ate_al = rpe = None
+    alignment: tuple[np.ndarray, np.ndarray] | None = None
     if gt_T is not None:
         _, Q = _pose_pair(P, gt_T)
         ate = ate_rmse(P, Q, align=False)
         ate_al = ate_rmse(P, Q, align=True)
         rpe = rpe_trans_rmse(P, Q, delta=1) if frames > 1 else None
+        alignment = align_se3(P[:, :3, 3], Q[:, :3, 3])
 
     est_pos = _points(est_landmark_pos, "est_landmark_pos")
     m = est_pos.shape[0]
@@ -602,7 +615,9 @@ def evaluate(
         est_cls = _labels(est_landmark_class, m, "est_landmark_class")
 
     scores: LandmarkScores | None = None
+    scores_al: LandmarkScores | None = None
     landmark_to_gt: dict[int, int] | None = None
+    to_gt_al: dict[int, int] | None = None
     if gt_landmark_pos is not None:
         gt_pos = _points(gt_landmark_pos, "gt_landmark_pos")
         g = gt_pos.shape[0]
@@ -618,14 +633,20 @@ def evaluate(
         )
         scores = landmark_scores(est_pos, gt_pos, match_radius, est_cls, gt_cls)
         landmark_to_gt = {int(est_ids[a]): int(gt_ids[b]) for a, b in scores.matches}
+        if alignment is not None:  # the map moved by the trajectory's SE(3) alignment
+            R, t = alignment
+            scores_al = landmark_scores(est_pos @ R.T + t, gt_pos, match_radius, est_cls, gt_cls)
+            to_gt_al = {int(est_ids[a]): int(gt_ids[b]) for a, b in scores_al.matches}
     elif not (np.isfinite(match_radius) and match_radius > 0):
         raise MetricsError(f"match_radius must be a positive finite number, got {match_radius!r}")
 
-    assoc_acc = ari = None
+    assoc_acc = assoc_acc_al = ari = None
     if detection_gt is not None:
         ari = association_ari(assignments, detection_gt)
         if landmark_to_gt is not None:
             assoc_acc = association_accuracy(assignments, detection_gt, landmark_to_gt)
+        if to_gt_al is not None:
+            assoc_acc_al = association_accuracy(assignments, detection_gt, to_gt_al)
     else:
         _assignment_map(assignments)  # still reject malformed or duplicated assignments
 
@@ -659,6 +680,9 @@ def evaluate(
         "landmark_f1_class_aware": scores.f1_class_aware if scores else None,
         "landmark_position_error": scores.position_error if scores else None,
         "landmark_class_accuracy": scores.class_accuracy if scores else None,
+        "landmark_f1_aligned": scores_al.f1 if scores_al else None,
+        "duplicate_landmarks_aligned": scores_al.duplicates if scores_al else None,
+        "association_accuracy_aligned": assoc_acc_al,
         "trajectory": str(trajectory_label),
     }
     return report

@@ -634,11 +634,57 @@ def test_evaluate_without_ground_truth() -> None:
         "ate_rmse", "ate_rmse_aligned", "rpe_trans_rmse", "landmark_precision", "landmark_recall",
         "landmark_f1", "num_gt_landmarks", "duplicate_landmarks", "association_accuracy", "ari",
         "landmark_f1_class_aware", "landmark_position_error", "landmark_class_accuracy",
+        "landmark_f1_aligned", "duplicate_landmarks_aligned", "association_accuracy_aligned",
     ]  # fmt: skip
     assert all(report[k] is None for k in needs_gt)
     assert report["num_landmarks"] == 3 and report["frames"] == 6
     assert report["trajectory"] == "online"
     json.dumps(report, allow_nan=False)
+
+
+def test_aligned_landmark_metrics_forgive_a_map_turned_as_a_whole() -> None:
+    """A right map turned 1.5 degrees about the start (a heading error nothing but absolute
+    heading removes): its far landmarks lie 2.6 m off, beyond the 1 m radius, so the plain
+    matching fails them; the ``*_aligned`` metrics move the map by the trajectory's alignment
+    first and score it as right. Without poses ground truth they are ``None``."""
+    n = 101
+    gt_T = np.repeat(np.eye(4)[None], n, axis=0)
+    gt_T[:, 0, 3] = np.linspace(0.0, 100.0, n)
+    gt_lm = np.array([[x, y, 0.0] for x in (10.0, 50.0, 90.0, 100.0) for y in (-4.0, 4.0)])
+    a = np.deg2rad(1.5)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    est_T = gt_T.copy()
+    est_T[:, :3, :3] = Rz
+    est_T[:, :3, 3] = gt_T[:, :3, 3] @ Rz.T
+    est_lm = gt_lm @ Rz.T
+    ids = np.arange(len(gt_lm))
+    assignments = [(t, 0, int(j)) for t, j in zip(range(n), np.resize(ids, n), strict=True)]
+    detection_gt = {(t, 0): int(j) for t, _, j in assignments}
+    args = _scenario() | {
+        "est_T": est_T,
+        "gt_T": gt_T,
+        "est_landmark_ids": ids,
+        "est_landmark_pos": est_lm,
+        "est_landmark_class": None,
+        "gt_landmark_ids": ids + 100,
+        "gt_landmark_pos": gt_lm,
+        "gt_landmark_class": None,
+        "assignments": assignments,
+        "detection_gt": {k: v + 100 for k, v in detection_gt.items()},
+        "frontend_ms": [1.0] * n,
+        "backend_ms": [1.0] * n,
+    }
+    report = evaluate(**args)
+    assert report["ate_rmse"] > 1.0 and report["ate_rmse_aligned"] == pytest.approx(0, abs=1e-9)
+    assert report["landmark_f1"] < 0.8 and report["association_accuracy"] < 0.8
+    assert report["ari"] == pytest.approx(1.0)  # needs no matching
+    assert report["landmark_f1_aligned"] == pytest.approx(1.0)
+    assert report["duplicate_landmarks_aligned"] == 0
+    assert report["association_accuracy_aligned"] == pytest.approx(1.0)
+    no_poses = evaluate(**args | {"gt_T": None})
+    assert no_poses["landmark_f1"] == report["landmark_f1"]
+    assert no_poses["landmark_f1_aligned"] is None
+    assert no_poses["association_accuracy_aligned"] is None
 
 
 def test_evaluate_partial_ground_truth() -> None:
