@@ -357,15 +357,6 @@ def load_config(data: dict[str, Any] | None = None) -> Config:
         raise ConfigError(f"invalid configuration: {msgs}") from exc
 
 
-def load_config_file(path: str) -> Config:
-    """Load a YAML or JSON configuration file (defaults for the keys it does not set)."""
-    data = read_config_file(path)
-    try:
-        return load_config(data)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
-
-
 def read_config_file(path: str) -> dict[str, Any]:
     """The mapping a YAML or JSON configuration file holds (not yet validated)."""
     import yaml

@@ -174,8 +174,15 @@ def ate_rmse(est_T: np.ndarray, gt_T: np.ndarray, align: bool) -> float:
     P, Q = _pose_pair(est_T, gt_T)
     p = P[:, :3, 3]
     q = Q[:, :3, 3]
-    if align:
-        R, t = align_se3(p, q)
+    return _position_rmse(p, q, align_se3(p, q) if align else None)
+
+
+def _position_rmse(
+    p: np.ndarray, q: np.ndarray, alignment: tuple[np.ndarray, np.ndarray] | None
+) -> float:
+    """RMSE of ``p - q`` (N, 3), ``p`` first moved by ``alignment`` ``(R, t)`` when given."""
+    if alignment is not None:
+        R, t = alignment
         p = p @ R.T + t
     return float(np.sqrt(np.mean(np.sum((p - q) ** 2, axis=1))))
 
@@ -600,10 +607,11 @@ def evaluate(
     alignment: tuple[np.ndarray, np.ndarray] | None = None
     if gt_T is not None:
         _, Q = _pose_pair(P, gt_T)
-        ate = ate_rmse(P, Q, align=False)
-        ate_al = ate_rmse(P, Q, align=True)
+        p, q = P[:, :3, 3], Q[:, :3, 3]
+        alignment = align_se3(p, q)  # for the aligned ATE and the aligned landmark metrics
+        ate = _position_rmse(p, q, None)
+        ate_al = _position_rmse(p, q, alignment)
         rpe = rpe_trans_rmse(P, Q, delta=1) if frames > 1 else None
-        alignment = align_se3(P[:, :3, 3], Q[:, :3, 3])
 
     est_pos = _points(est_landmark_pos, "est_landmark_pos")
     m = est_pos.shape[0]

@@ -1069,7 +1069,6 @@ class LogRun:
             self.load_error = f"{self.path}: reading the whole log failed: {exc}"
             with self._lock:
                 self.loading = False
-                self._expected = self._n
             return False
         with self._lock:
             if self._closed:
@@ -1079,7 +1078,6 @@ class LogRun:
             self._adopt(whole)
             self.inputs.reset(whole)
             self._views.clear()
-            self._expected = self._n
             first.close()
         self._notify()
         return True

@@ -1,12 +1,13 @@
 """The viewer's HTTP/websocket server, started before anything heavy (docs/viewer.md).
 
-``bpda-slam view LOG`` spends its first seconds importing the estimator's modules and
-indexing the log; a browser spends its first seconds loading and starting viser's client
-bundle. :func:`start_server` imports only viser and starts the server, so the URL is printed
-(and a browser can load the client) while the log is still being opened: the two overlap
-instead of adding up. Clients that connect before the run is ready see a one-line notice
-(:func:`show_notice`); :class:`~bpda_slam.viewer.app.ViewerApp` registers its connect
-callback once the run is open, and viser applies it to the clients already connected.
+``bpda-slam view LOG`` spends its first second importing the estimator's modules and
+opening the log (its first frames; ``LogRun`` reads the rest later); a browser spends its
+first seconds loading and starting viser's client bundle. :func:`start_server` imports only
+viser and starts the server, so the URL is printed (and a browser can load the client) while
+the log is still being opened: the two overlap instead of adding up. Clients that connect
+before the run is ready see a one-line notice (:func:`show_notice`);
+:class:`~bpda_slam.viewer.app.ViewerApp` registers its connect callback once the run is open,
+and viser applies it to the clients already connected.
 
 This module must stay light: viser (and numpy) only.
 """
