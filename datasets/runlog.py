@@ -63,6 +63,7 @@ import pickle
 import re
 import struct
 import sys
+import threading
 import time
 import warnings
 import zlib
@@ -1863,12 +1864,21 @@ class _ChunkSource:
     data: bytes | None = None
 
 
-_ZSTD: Final = zstandard.ZstdDecompressor()
+_THREAD: Final = threading.local()
+
+
+def _zstd() -> zstandard.ZstdDecompressor:
+    """This thread's zstd decompressor: a ``ZstdDecompressor`` is not safe to share between
+    threads (shared, concurrent reads of a valid log came out damaged or crashed)."""
+    dz = getattr(_THREAD, "zstd", None)
+    if dz is None:
+        dz = _THREAD.zstd = zstandard.ZstdDecompressor()
+    return dz
 
 
 def _decompress(compression: str, raw: bytes | memoryview, size: int) -> bytes:
     if compression == "zstd":
-        return _ZSTD.decompress(raw, max_output_size=max(size, 1))
+        return _zstd().decompress(raw, max_output_size=max(size, 1))
     if compression == "lz4":
         import lz4.frame
 
@@ -2405,6 +2415,8 @@ class RunLog:
     def __init__(self, path: str | os.PathLike[str], *, max_frames: int | None = None) -> None:
         self.path = Path(path)
         label = str(path)
+        self._lock = threading.Lock()
+        self._closed = False
         if max_frames is not None and max_frames < 1:
             raise ValueError(f"max_frames must be at least 1, got {max_frames}")
         try:
@@ -2428,7 +2440,6 @@ class RunLog:
             self.close()
             raise
         self._cache: OrderedDict[int, bytes] = OrderedDict()
-        self._snapshot_cache: OrderedDict[int, np.ndarray] = OrderedDict()
 
     # -- building the indexes -------------------------------------------------------------
 
@@ -2654,15 +2665,19 @@ class RunLog:
         src = self._ix.chunks[k]
         if src.data is not None:
             return src.data
-        data = self._cache.get(k)
-        if data is None:
-            raw = memoryview(self._buf)[src.offset : src.offset + src.length]
-            data = _decompress(src.compression, raw, src.uncompressed_size)
+        with self._lock:
+            data = self._cache.get(k)
+            if data is not None:
+                self._cache.move_to_end(k)
+                return data
+            if self._closed:
+                raise RunLogError(f"{self.path}: the log was closed")
+            with memoryview(self._buf) as view:
+                raw = view[src.offset : src.offset + src.length]
+                data = _decompress(src.compression, raw, src.uncompressed_size)
             self._cache[k] = data
             if len(self._cache) > self._CHUNK_CACHE:
                 self._cache.popitem(last=False)
-        else:
-            self._cache.move_to_end(k)
         return data
 
     def _data(self, loc: _Loc) -> bytes:
@@ -2814,13 +2829,17 @@ class RunLog:
     # -- lifetime -------------------------------------------------------------------------
 
     def close(self) -> None:
-        buf = getattr(self, "_buf", None)
-        if isinstance(buf, mmap.mmap):
-            buf.close()
-        self._buf = b""
-        fh = getattr(self, "_fh", None)
-        if fh is not None:
-            fh.close()
+        """Release the file; safe while other threads read (they finish their chunk first,
+        later reads raise :class:`RunLogError`)."""
+        with self._lock:
+            self._closed = True
+            buf = getattr(self, "_buf", None)
+            if isinstance(buf, mmap.mmap):
+                buf.close()
+            self._buf = b""
+            fh = getattr(self, "_fh", None)
+            if fh is not None:
+                fh.close()
 
     def __enter__(self) -> RunLog:
         return self
