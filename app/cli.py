@@ -114,9 +114,11 @@ def _report_skips(ds: object) -> None:
                 f"{item.get('field')}: {item.get('reason')}",
                 err=True,
             )
-    truncated = (getattr(ds, "extra", {}) or {}).get("truncated")
-    if truncated:
-        typer.secho(f"warning: {truncated}", fg=typer.colors.YELLOW, err=True)
+    extra = getattr(ds, "extra", {}) or {}
+    status = extra.get("status")
+    if status is not None and not status.is_complete:
+        where = extra.get("path", getattr(ds, "name", ""))
+        typer.secho(f"warning: {where}: {status.headline()}", fg=typer.colors.YELLOW, err=True)
 
 
 @app.command("run")
@@ -289,6 +291,7 @@ def inspect_cmd(
             "skipped_detections": ds.skipped_detections,
             "ground_truth": ds.ground_truth_landmarks is not None,
             "truncated": ds.extra.get("truncated"),
+            "status": ds.extra["status"].as_dict(),
         }
         typer.echo(json.dumps(info, indent=None if as_json else 2))
         return
@@ -304,7 +307,11 @@ def _print_log_summary(path: Path, s: dict) -> None:
 
     con = Console()
     con.print(f"[bold]{path}[/bold]: run log")
-    for key in ("strategy", "dataset", "frames", "complete", "truncated", "created"):
+    status = s.get("status") or {}
+    if status:
+        style = "green" if status.get("state") == "complete" else "bold yellow"
+        con.print(f"  status: [{style}]{status.get('headline')}[/{style}]")
+    for key in ("strategy", "dataset", "frames", "created"):
         if key in s and s[key] is not None:
             con.print(f"  {key}: {s[key]}")
     for key in ("decisions", "counts"):
@@ -506,6 +513,12 @@ def serve_cmd(
 
 
 def main() -> None:
+    import warnings
+
+    from bpda_slam.datasets.status import TruncatedWarning
+
+    # The commands report a cut-short input once, from its FileStatus.
+    warnings.simplefilter("ignore", TruncatedWarning)
     app()
 
 

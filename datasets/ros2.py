@@ -100,6 +100,7 @@ from scipy.spatial.transform import Rotation
 from bpda_slam.core.types import Detection, Frame, Odometry, SensorModel, is_spd
 
 from .base import InMemoryDataset
+from .status import Cut, FileStatus, TruncatedWarning
 
 __all__ = [
     "DETECTIONS_TYPE",
@@ -196,7 +197,7 @@ class Ros2BagError(ValueError):
         super().__init__(f"{location}: {problem}")
 
 
-class Ros2BagTruncatedWarning(UserWarning):
+class Ros2BagTruncatedWarning(TruncatedWarning):
     """A bag ends early or is damaged; the frames before the damage were read."""
 
 
@@ -379,6 +380,7 @@ class _Damage:
     size: int | None
     cause: str
     recovered: int = 0  # messages recovered from a cut chunk
+    cut: Cut = Cut.FILE_ENDS
 
     def describe(self) -> str:
         of = f" of {self.size}" if self.size is not None else ""
@@ -481,7 +483,14 @@ def _records(sf: _StorageFile) -> Iterator[McapRecord | _Damage]:
             try:
                 prefix = _read_exact(stream, 9)
                 if len(prefix) == 0:
-                    yield _Damage(label, offset, size, "the file ends before the MCAP footer")
+                    yield _Damage(
+                        label,
+                        offset,
+                        size,
+                        "the file ends before the MCAP footer",
+                        0,
+                        Cut.NO_FOOTER,
+                    )
                     return
                 if len(prefix) < 9:
                     yield _Damage(label, offset, size, "incomplete record header")
@@ -494,7 +503,7 @@ def _records(sf: _StorageFile) -> Iterator[McapRecord | _Damage]:
                 else:
                     body = _read_exact(stream, length)
             except _DECODE_ERRORS as exc:
-                yield _Damage(label, offset, size, f"cannot decompress ({exc})")
+                yield _Damage(label, offset, size, f"cannot decompress ({exc})", 0, Cut.CORRUPT)
                 return
             if len(body) < length:
                 recovered = _cut_chunk(body) if opcode == Opcode.CHUNK else []
@@ -505,7 +514,8 @@ def _records(sf: _StorageFile) -> Iterator[McapRecord | _Damage]:
             try:
                 records = _parse_record(opcode, body)
             except _DECODE_ERRORS as exc:
-                yield _Damage(label, offset, size, f"corrupt record ({exc or type(exc).__name__})")
+                why = f"corrupt record ({exc or type(exc).__name__})"
+                yield _Damage(label, offset, size, why, 0, Cut.CORRUPT)
                 return
             if records is None:  # DataEnd or Footer: the data section is complete
                 return
@@ -1450,7 +1460,12 @@ def read_ros2_bag(
             topic=det_name,
         )
     truncated = None
+    status = FileStatus.complete(len(frames))
     if scan.damage is not None:
+        d = scan.damage
+        status = FileStatus.stopped(
+            len(frames), d.cut, d.offset, d.size, d.cause, None, d.recovered
+        )
         truncated = (
             f"{scan.damage.describe()}; stopped after frame {len(frames) - 1} "
             f"(stamp {_fmt_stamp(last_stamp)})"
@@ -1474,6 +1489,7 @@ def read_ros2_bag(
             "body_frame": traj.child,
             "sensor_frames": dict(sensors.source),
             "truncated": truncated,
+            "status": status,
             "skipped": skipped,
             "source_indices": source_indices,
             "unknown_classes": sorted(convert.unknown),

@@ -105,6 +105,7 @@ from .scenario import (
     ScenarioWriter,
     schema_bytes,
 )
+from .status import RUN_METADATA, SUMMARY_METADATA, Cut, FileStatus
 
 __all__ = [
     "ASSOCIATIONS_TOPIC",
@@ -137,8 +138,6 @@ __all__ = [
 ]
 
 RUNLOG_FORMAT_VERSION: Final = "1"
-RUN_METADATA: Final = "bpda.run"
-SUMMARY_METADATA: Final = "bpda.summary"
 
 ASSOCIATIONS_TOPIC: Final = "/bpda/associations"
 LANDMARKS_TOPIC: Final = "/bpda/landmarks"
@@ -1928,7 +1927,7 @@ class _Index:
         self.lm_msgs: dict[int, _LandmarkBlock] = {}
         self.data_end = False
         self.stopped_at: int | None = None  # the scan stopped here at its frame limit
-        self.damage: tuple[int, str] | None = None
+        self.damage: tuple[int, str, Cut] | None = None
         self.recovered = 0
         self.size = 0
 
@@ -1952,7 +1951,7 @@ class _Scanner:
         pos = len(_MAGIC)
         while pos < size:
             if pos + 9 > size:
-                self._damage(pos, "the file ends inside a record header")
+                self._damage(pos, "the file ends inside a record header", Cut.FILE_ENDS)
                 return
             op = buf[pos]
             length = int.from_bytes(buf[pos + 1 : pos + 9], "little")
@@ -1960,25 +1959,27 @@ class _Scanner:
             if end > size:
                 if op == Opcode.CHUNK and not ix.data_end:
                     self._cut_chunk(pos, body_start, size)
-                self._damage(pos, "the file ends inside a record (incomplete chunk)")
+                self._damage(pos, "the file ends inside a record (incomplete chunk)", Cut.FILE_ENDS)
                 return
             try:
                 if op == Opcode.FOOTER:
                     return
                 self._record(op, pos, body_start, end)
             except (ValueError, KeyError, IndexError, struct.error, zstandard.ZstdError) as exc:
-                self._damage(pos, f"corrupt record ({exc})")
+                self._damage(pos, f"corrupt record ({exc})", Cut.CORRUPT)
                 return
             pos = end
             if self.frame_limit is not None and len(ix.timings) >= self.frame_limit:
                 if pos < size:
                     ix.stopped_at = pos
                 return
-        self._damage(size, "the file ends before the MCAP footer (writing was interrupted)")
+        self._damage(
+            size, "the file ends before the MCAP footer (writing was interrupted)", Cut.NO_FOOTER
+        )
 
-    def _damage(self, offset: int, cause: str) -> None:
+    def _damage(self, offset: int, cause: str, cut: Cut) -> None:
         if not self.ix.data_end:
-            self.ix.damage = (offset, cause)
+            self.ix.damage = (offset, cause, cut)
 
     def _record(self, op: int, pos: int, start: int, end: int) -> None:
         buf, ix = self.buf, self.ix
@@ -2473,12 +2474,21 @@ class RunLog:
             n += 1
         self.num_frames = n
         self.truncated: str | None = None
+        expected = int(run.get("frames_in_dataset", "0") or 0) or None
+        self.status: FileStatus = (
+            FileStatus.complete(n, ix.size)
+            if self.complete
+            else FileStatus.interrupted(n, ix.size, expected)
+        )
         if ix.damage is not None:
-            offset, cause = ix.damage
+            offset, cause, cut = ix.damage
             rec = f"; {ix.recovered} messages recovered from the cut chunk" if ix.recovered else ""
             self.truncated = (
                 f"{label}: truncated or damaged at byte offset {offset} of {ix.size} ({cause}); "
                 f"{n} complete frames (0..{n - 1}){rec}"
+            )
+            self.status = FileStatus.stopped(
+                n, cut, offset, ix.size, cause, expected, ix.recovered
             )
         self._build_frames()
         self._build_poses()
@@ -2886,6 +2896,7 @@ def summarize_log(path: str | os.PathLike[str]) -> dict[str, Any]:
             "frames": log.num_frames,
             "complete": log.complete,
             "truncated": log.truncated,
+            "status": log.status.as_dict(),
             "strategy": log.strategy,
             "dataset": log.dataset_name,
             "created": log.created,

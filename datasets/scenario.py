@@ -71,6 +71,7 @@ from bpda_slam.core.types import (
 )
 
 from .base import InMemoryDataset
+from .status import RUN_METADATA, SUMMARY_METADATA, Cut, FileStatus, TruncatedWarning
 
 __all__ = [
     "CHANNEL_SCHEMAS",
@@ -187,7 +188,7 @@ class ScenarioError(ValueError):
         super().__init__(f"{location}: {problem}")
 
 
-class ScenarioTruncatedWarning(UserWarning):
+class ScenarioTruncatedWarning(TruncatedWarning):
     """A scenario file ends early or is damaged; the frames before the damage were read."""
 
 
@@ -898,6 +899,7 @@ class _Damage:
     offset: int
     cause: str
     recovered: int = 0  # messages recovered from the cut chunk
+    cut: Cut = Cut.CORRUPT
 
 
 def _partial_chunk_records(raw: bytes) -> list[McapRecord]:
@@ -999,6 +1001,9 @@ class ScenarioReader:
         list of each detection kept in ``Frame.detections`` (elsewhere they are equal)."""
         self.truncated: str | None = None
         """Where and why reading stopped early, or ``None`` when the file is complete."""
+        self.status: FileStatus | None = None
+        """Complete, cut short or damaged (:mod:`.status`), once the file has been read."""
+        self._run_records: dict[str, dict[str, str]] = {}
         self._ground_truth_landmarks: tuple[GroundTruthLandmark, ...] | None = None
 
         self._schemas: dict[int, Schema] = {}
@@ -1115,15 +1120,16 @@ class ScenarioReader:
             except _DECODE_ERRORS as exc:
                 offset = self._offset
                 if offset >= self._size:
-                    cause = "the file ends before the MCAP footer"
+                    cause, cut = "the file ends before the MCAP footer", Cut.NO_FOOTER
                 else:
                     detail = str(exc) or type(exc).__name__
                     cause = f"incomplete or corrupt record ({detail})"
+                    cut = self._cut_at(offset)
                 self._file.seek(offset)
                 recovered = _partial_chunk_records(self._file.read())
                 yield from recovered
                 n_messages = sum(isinstance(r, Message) for r in recovered)
-                yield _Damage(offset, cause, n_messages)
+                yield _Damage(offset, cause, n_messages, cut)
                 return
             self._offset = self._file.tell()
             yield from inner
@@ -1149,6 +1155,8 @@ class ScenarioReader:
         elif isinstance(record, Metadata):
             if record.name == METADATA_NAME:
                 self._on_metadata(record.metadata)
+            elif record.name in (RUN_METADATA, SUMMARY_METADATA):
+                self._run_records[record.name] = dict(record.metadata)
         elif isinstance(record, DataEnd):
             self._data_end = True
 
@@ -1585,6 +1593,7 @@ class ScenarioReader:
                     )
             self._emit(final=True)
             self.close()
+            self.status = self._end_status()
             return
         self._emit(final=True, complete_only=True)
         self.close()
@@ -1600,7 +1609,36 @@ class ScenarioReader:
             f"{self._size} ({damage.cause}); stopped after frame {self._next_emit - 1}"
             f"{recovered}"
         )
+        self.status = FileStatus.stopped(
+            self._next_emit,
+            damage.cut,
+            damage.offset,
+            self._size,
+            damage.cause,
+            self._expected_frames(),
+            damage.recovered,
+        )
         warnings.warn(self.truncated, ScenarioTruncatedWarning, stacklevel=4)
+
+    def _expected_frames(self) -> int | None:
+        run = self._run_records.get(RUN_METADATA, {})
+        return int(run.get("frames_in_dataset", "0") or 0) or None
+
+    def _end_status(self) -> FileStatus:
+        """A well-formed file is complete unless it is a run log without its end record (the
+        run that wrote it was interrupted)."""
+        if RUN_METADATA in self._run_records and SUMMARY_METADATA not in self._run_records:
+            return FileStatus.interrupted(self._next_emit, self._size, self._expected_frames())
+        return FileStatus.complete(self._next_emit, self._size)
+
+    def _cut_at(self, offset: int) -> Cut:
+        """Whether the record at ``offset`` runs past the end of the file (cut) or is whole
+        but cannot be decoded (damaged)."""
+        self._file.seek(offset)
+        head = self._file.read(9)
+        if len(head) < 9 or offset + 9 + int.from_bytes(head[1:], "little") > self._size:
+            return Cut.FILE_ENDS
+        return Cut.CORRUPT
 
 
 def iter_scenario(path: str | os.PathLike[str]) -> ScenarioReader:
@@ -1614,7 +1652,8 @@ def read_scenario(path: str | os.PathLike[str]) -> InMemoryDataset:
 
     ``name`` is the file stem. ``extra`` holds ``"path"``, ``"skipped"`` (one
     ``{"frame", "index", "field", "reason"}`` per dropped detection), ``"truncated"`` (where
-    reading stopped, or ``None``) and ``"source_indices"`` (frame -> original ``/detections``
+    reading stopped, or ``None``), ``"status"`` (:class:`~.status.FileStatus`: complete, cut
+    short or damaged) and ``"source_indices"`` (frame -> original ``/detections``
     positions of the kept detections, for frames with skipped ones).
     """
     with ScenarioReader(path) as reader:
@@ -1631,6 +1670,7 @@ def read_scenario(path: str | os.PathLike[str]) -> InMemoryDataset:
             "path": str(path),
             "skipped": [dataclasses.asdict(s) for s in reader.skipped],
             "truncated": reader.truncated,
+            "status": reader.status,
             "source_indices": dict(reader.source_indices),
         },
     )

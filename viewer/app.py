@@ -639,7 +639,10 @@ class ClientSession:
             what = f"<b>{m.label}</b>"
         else:
             what = f"<b>re-run: {v.toggles.describe(base.toggles)}</b>"
-        if m.finished and v.status != "failed":
+        fs = getattr(m, "file_status", None)
+        if fs is not None and not fs.is_complete and v.status != "failed":
+            state = f"<b>{fs.headline()}</b>"
+        elif m.finished and v.status != "failed":
             state = f"{m.num_frames()} frames, finished"
         elif v.status == "failed":
             state = f"failed: {v.error}"
@@ -649,7 +652,7 @@ class ClientSession:
             state = f"reading the log: {m.num_frames()} of {m.total_frames} frames so far…"
         else:
             state = f"running: {m.num_frames()} / {m.total_frames} frames"
-        trunc = getattr(m, "truncated", None) or getattr(m, "load_error", None)
+        trunc = getattr(m, "load_error", None)
         warn = f'<div style="color:#c0392b">{trunc}</div>' if trunc else ""
         return f'<div id="bpda-status" style="font-size:0.85em">{what} · {state}</div>{warn}'
 
@@ -816,6 +819,9 @@ def _pending_text(model: RunModel) -> str:
         return "running…"
     if getattr(model, "index_progress", 1.0) < 1.0:
         return "computing…"
+    fs = getattr(model, "file_status", None)
+    if fs is not None and not fs.is_complete:
+        return "n/a (cut short)"
     return "n/a"
 
 

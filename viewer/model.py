@@ -50,6 +50,7 @@ from bpda_slam.core.types import (
     SensorModel,
     StepResult,
 )
+from bpda_slam.datasets.status import FileStatus
 
 CHECKPOINT_EVERY = 32
 """Frames between full copies of the trajectory and landmark set in :class:`LiveRun`."""
@@ -1055,6 +1056,7 @@ class LogRun:
         self._log = log
         self.loading = bool(getattr(log, "partial", False))
         self.truncated: str | None = getattr(log, "truncated", None)
+        self.file_status: FileStatus | None = None if self.loading else log.status
         self._metrics: dict[str, Any] | None = log.metrics
         self._n = int(log.num_frames)
         self._online = np.asarray(log.online_trajectory)[:, :3, 3] if self._n else np.zeros((0, 3))
