@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import shutil
+import threading
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -42,6 +43,7 @@ from bpda_slam.datasets.ros2 import (
     ros_pose_covariance_to_tangent,
     tangent_to_ros_pose_covariance,
 )
+from bpda_slam.datasets.status import FileState
 
 # vision_msgs 4.x (ROS 2 Humble and later), written out as message definition text.
 VISION_MSGS = {
@@ -736,6 +738,9 @@ def test_truncated_file_reads_up_to_the_damage(
         assert 0 < len(got) < len(sim)
         assert "stopped after frame" in got.extra["truncated"]
         assert str(cut) in got.extra["truncated"]
+        status = got.extra["status"]
+        assert status.state is FileState.CUT_SHORT and status.reason
+        assert status.frames == len(got) and "cut short at frame" in status.headline()
         assert_same_frames(list(got), list(sim)[: len(got)])
     # Within the first chunk: the complete messages of the cut chunk are recovered.
     first = tmp_path / "first.mcap"
@@ -750,6 +755,28 @@ def test_truncated_file_reads_up_to_the_damage(
     bogus.write_bytes(b"not a bag at all")
     with pytest.raises(Ros2BagError, match="not an MCAP file"):
         read_ros2_bag(bogus)
+
+
+def test_a_whole_bag_is_complete(sim: InMemoryDataset, sim_bag: Path) -> None:
+    status = read_ros2_bag(sim_bag, classes=sim.class_names).extra["status"]
+    assert status.state is FileState.COMPLETE and status.frames == len(sim)
+
+
+def test_threads_reading_one_bag_get_the_same_frames(sim: InMemoryDataset, sim_bag: Path) -> None:
+    out: list[Any] = []
+
+    def job() -> None:
+        for _ in range(2):
+            out.append(read_ros2_bag(sim_bag, classes=sim.class_names, id_is_ground_truth=True))
+
+    threads = [threading.Thread(target=job) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(out) == 12
+    for got in out:
+        assert_same_frames(list(got), list(sim))
 
 
 def test_nan_values(tmp_path: Path) -> None:
