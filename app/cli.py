@@ -104,6 +104,46 @@ def simulate_cmd(
     )
 
 
+@app.command("convert")
+def convert_cmd(
+    source: Annotated[
+        str,
+        typer.Argument(
+            help="a registered data set (sim:office, victoria-park?odometry=file, rgbd:office), "
+            "a scenario .mcap or a ROS 2 bag"
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="the .mcap file to write")],
+    odometry_scale: Annotated[
+        float, typer.Option("--odometry-scale", help="factor on every odometry covariance")
+    ] = 1.0,
+    detection_scale: Annotated[
+        float, typer.Option("--detection-scale", help="factor on every detection covariance")
+    ] = 1.0,
+    format_: Annotated[
+        str, typer.Option("--format", help="scenario (DESIGN.md §6) or ros2 (a ROS 2 bag)")
+    ] = "scenario",
+) -> None:
+    """Write a data set as a scenario file or ROS 2 bag with scaled covariances (a test input;
+    docs/formats.md, "Converting and scaling"). Ground truth is kept when the source has it."""
+    from bpda_slam.datasets.convert import ConvertError, convert
+    from bpda_slam.datasets.registry import DatasetError
+
+    try:
+        report = convert(
+            source,
+            out,
+            odometry_scale=odometry_scale,
+            detection_scale=detection_scale,
+            fmt=format_,
+        )
+    except (ConvertError, DatasetError, ValueError, OSError) as exc:
+        _fail(str(exc))
+    typer.echo(report.summary())
+    for note in report.notes:
+        typer.secho(f"note: {note}", fg=typer.colors.YELLOW, err=True)
+
+
 def _report_skips(ds: object) -> None:
     skipped = getattr(ds, "skipped_detections", 0)
     if skipped:
