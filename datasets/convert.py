@@ -30,6 +30,7 @@ import dataclasses
 import enum
 import math
 import os
+import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -192,19 +193,33 @@ def scale_dataset(dataset: Dataset, scales: CovarianceScales) -> InMemoryDataset
 # --------------------------------------------------------------------------------------------
 
 
+def _is_bag(path: str) -> bool:
+    """:func:`~.ros2.is_ros2_bag`, with a file whose MCAP header is cut short read as no bag
+    (the scenario reader then reports the damage, naming the file)."""
+    from .ros2 import is_ros2_bag
+
+    try:
+        return is_ros2_bag(path)
+    except struct.error:
+        return False
+
+
 def open_source(source: str | os.PathLike[str], ros2: Mapping[str, Any] | None = None) -> Dataset:
     """Open ``source`` as :func:`~.registry.open_dataset` does; a bag written by
     :func:`.ros2_write.write_ros2_bag` is read with its recorded class order and ground truth
     (module docstring). ``ros2``: keyword arguments of :func:`~.ros2.read_ros2_bag`."""
     from .registry import open_dataset
-    from .ros2 import is_ros2_bag
 
     spec = os.fspath(source)
     is_path = os.path.exists(spec) or spec.endswith(".mcap")
     if is_path and not os.path.exists(spec):
         raise ConvertError("no such file or directory", path=spec)
-    if not (is_path and is_ros2_bag(spec)):
+    if not is_path:
         return open_dataset(spec, ros2=None if ros2 is None else dict(ros2))
+    if ros2 is None and not _is_bag(spec):
+        from .scenario import read_scenario
+
+        return read_scenario(spec)
     from .ros2 import read_ros2_bag
     from .ros2_write import bag_facts, read_ground_truth_poses
 

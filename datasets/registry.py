@@ -68,9 +68,7 @@ def parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
     return family, name, params
 
 
-def open_dataset(
-    spec: str, seed: int | None = None, ros2: dict | None = None
-) -> InMemoryDataset:
+def open_dataset(spec: str, seed: int | None = None, ros2: dict | None = None) -> InMemoryDataset:
     """Open a data set by registered name, scenario-file path or ROS 2 bag.
 
     ``seed`` (when given) overrides a ``seed`` parameter of simulated worlds. A path is read

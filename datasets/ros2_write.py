@@ -33,12 +33,14 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
@@ -383,8 +385,11 @@ def bag_facts(path: str | os.PathLike[str]) -> BagFacts | None:
     if not p.is_file():
         return None
     with open(p, "rb") as fh:
-        reader = make_reader(fh)
-        for record in reader.iter_metadata():
+        try:
+            records = list(make_reader(fh).iter_metadata())
+        except (McapError, EOFError, OSError, ValueError, struct.error):
+            return None  # a damaged bag: the reader reports the damage, read as any bag
+        for record in records:
             if record.name != BAG_METADATA:
                 continue
             try:

@@ -176,6 +176,7 @@ DEFAULT_SNAPSHOT_EVERY: Final = 50
 DEFAULT_POSE_TOLERANCE: Final = 1e-2
 """Metres (and rotation-matrix entries, ~radians): past poses that moved less are not re-logged."""
 
+
 def pose_decimals(pose_tolerance: float) -> tuple[int, int]:
     """Decimals of the translations (metres) and quaternion components written on
     ``/bpda/poses`` when ``pose_tolerance > 0`` (with 0, the full double precision is written):
@@ -185,6 +186,7 @@ def pose_decimals(pose_tolerance: float) -> tuple[int, int]:
     this channel was 100 MB of a 3,000-frame ``sim:loop`` log."""
     d = max(0, math.ceil(-math.log10(pose_tolerance / 20.0)))
     return d, d + 2
+
 
 WORLD_FRAME: Final = "world"
 BODY_FRAME: Final = "base_link"
