@@ -57,8 +57,9 @@ DEFAULT_SOURCES = (
     "victoria-park?odometry=file",
 )
 DEFAULT_SCALES = ((1.0, 1.0), (0.01, 0.25), (25.0, 4.0))
-REFERENCE_SOURCES = ("victoria-park",)
-"""Run by name with their own settings, for comparison (not converted)."""
+REFERENCE_SOURCES = ("victoria-park", "victoria-park?odometry=file")
+"""Run by name, not converted: the built-in loader with its calibration and settings (what
+the converted file lacks), and with the file's odometry (which the converted file must match)."""
 
 
 @dataclass
@@ -162,7 +163,7 @@ RULE = "|" + "---|" * 12
 def table_row(job: Job, facts: dict[str, Any]) -> str:
     m = job.result
     a, b = ("own", "own") if job.scales is None else (f"{job.scales[0]:g}", f"{job.scales[1]:g}")
-    name = job.source if job.scales is not None else f"{job.source} (built-in, its settings)"
+    name = job.source if job.scales is not None else f"{job.source} (built-in, by name)"
     strategy = job.strategy or "bpda-gmm (default)"
     if job.error is not None:
         return f"| {name} | {a} | {b} | {strategy} | failed: {job.error} |" + " |" * 7
@@ -248,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         "| | |",
         "|---|---|",
         f"| command | `{command.strip()}` |",
-        f"| commit | `{_git_head()}` |",
+        f"| commit | `{_git_head()}` (estimator: core/ as of `{_git_head('core')}`) |",
         f"| machine | {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}; {args.jobs} run(s) at a time |",
         f"| harness time | {time.perf_counter() - started:.0f} s |",
@@ -286,9 +287,11 @@ def _try_convert(src: str, s: tuple[float, float], work: Path, timeout: float) -
         return str(exc)
 
 
-def _git_head() -> str:
+def _git_head(path: str | None = None) -> str:
+    """The short commit of HEAD, or of the last commit that changed ``path``."""
+    what = ["log", "-1", "--format=%h", "--", path] if path else ["rev-parse", "--short", "HEAD"]
     proc = subprocess.run(
-        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+        ["git", "-C", str(ROOT), *what],
         capture_output=True,
         text=True,
         check=False,
@@ -299,6 +302,8 @@ def _git_head() -> str:
         text=True,
         check=False,
     ).stdout.strip()
+    if path:
+        return proc.stdout.strip()
     return proc.stdout.strip() + (" (with uncommitted changes)" if dirty else "")
 
 
