@@ -23,7 +23,12 @@ recording's own odometry and detection covariances, no calibration, no settings.
 The runs are the real command line in subprocesses, at most ``--jobs`` (2) at a time; timings
 are comparable only within one invocation (NOTES.md, "Machine speed").
 
-    .venv/bin/python scripts/robustness.py --output docs/robustness-baseline.md
+    .venv/bin/python scripts/robustness.py --output docs/robustness-baseline.md \
+        --json docs/robustness-baseline.json
+    .venv/bin/python scripts/robustness.py --render docs/robustness-baseline.json  # re-print
+
+The JSON report holds every run's full metrics, so a later estimator can be compared with this
+one key by key.
 """
 
 from __future__ import annotations
@@ -118,14 +123,14 @@ def run_job(job: Job, timeout: float) -> Job:
     return job
 
 
-def file_facts(path: Path) -> dict[str, Any]:
-    """Whether the file's detections carry ground-truth ids, and the dead-reckoning ATE: the
-    odometry deltas composed from frame 0's (the initial pose) against the ground-truth poses,
-    unaligned and SE(3)-aligned (core.metrics.ate_rmse), or ``None`` without ground truth."""
+def source_facts(source: str | Path) -> dict[str, Any]:
+    """Whether the data set's detections carry ground-truth ids, and the dead-reckoning ATE:
+    the odometry deltas composed from frame 0's (the initial pose) against the ground-truth
+    poses, unaligned and SE(3)-aligned (core.metrics.ate_rmse), or ``None`` without them."""
     from bpda_slam.core.metrics import ate_rmse
-    from bpda_slam.datasets.scenario import read_scenario
+    from bpda_slam.datasets.registry import open_dataset
 
-    ds = read_scenario(path)
+    ds = open_dataset(str(source))
     has_ids = any(d.has_gt for f in ds for d in f.detections)
     T = np.eye(4)
     chain = []
@@ -153,6 +158,23 @@ def _fmt(v: Any, digits: int = 3) -> str:
     return str(v)
 
 
+LEGEND = """\
+Each source is converted with `bpda-slam convert SOURCE --out F.mcap --odometry-scale A \
+--detection-scale B` (every odometry covariance times A, every detection covariance times B;
+ground truth kept; no data set settings, which a scenario file cannot carry) and run with
+`bpda-slam run F.mcap --metrics-json M.json --quiet`: the default configuration, plus
+`--strategy oracle` where the detections carry ground-truth ids. Columns (docs/metrics.md):
+landmark F1 (unaligned, 1 m matching), ARI of the detections' clustering, ATE RMSE of the
+converged trajectory unaligned and SE(3)-aligned, the dead-reckoning ATE (the odometry chain
+alone, unaligned, against the same ground truth), confirmed landmarks (ground-truth
+landmarks), the run's frames/s and the command's wall time (process start included).
+`victoria-park?odometry=file` has no ground truth: its "ground truth" poses and landmarks are
+the built-in loader's batch reference solution, which the conversion stores as the file's
+`/ground_truth/poses` and `/ground_truth/landmarks`, and its ids are the file's reference
+association. The rows "built-in, by name" run the loader directly: `victoria-park` with its
+self-calibrated odometry and the settings it states, and `victoria-park?odometry=file`, which
+the converted file at A = B = 1 must reproduce."""
+
 HEADER = (
     "| source | A (odom) | B (det) | strategy | F1 | ARI | ATE (m) | aligned ATE (m) "
     "| dead reckoning ATE (m) | landmarks (gt) | frames/s | run (s) |"
@@ -160,13 +182,16 @@ HEADER = (
 RULE = "|" + "---|" * 12
 
 
-def table_row(job: Job, facts: dict[str, Any]) -> str:
-    m = job.result
-    a, b = ("own", "own") if job.scales is None else (f"{job.scales[0]:g}", f"{job.scales[1]:g}")
-    name = job.source if job.scales is not None else f"{job.source} (built-in, by name)"
-    strategy = job.strategy or "bpda-gmm (default)"
-    if job.error is not None:
-        return f"| {name} | {a} | {b} | {strategy} | failed: {job.error} |" + " |" * 7
+def table_row(row: dict[str, Any]) -> str:
+    """One markdown row of a run record (:func:`run_record`)."""
+    m = row["metrics"] or {}
+    scales = row["scales"]
+    a, b = ("own", "own") if scales is None else (f"{scales[0]:g}", f"{scales[1]:g}")
+    name = row["source"] if scales is not None else f"{row['source']} (built-in, by name)"
+    strategy = row["strategy"] or "bpda-gmm (default)"
+    if row["error"] is not None:
+        return f"| {name} | {a} | {b} | {strategy} | failed: {row['error']} |" + " |" * 7
+    dr = row["dead_reckoning"] or {}
     gt = m.get("num_gt_landmarks")
     landmarks = f"{m.get('num_landmarks')} ({gt if gt is not None else 'n/a'})"
     cells = [
@@ -178,12 +203,49 @@ def table_row(job: Job, facts: dict[str, Any]) -> str:
         _fmt(m.get("ari")),
         _fmt(m.get("ate_rmse")),
         _fmt(m.get("ate_rmse_aligned")),
-        _fmt(facts.get("dr_ate")),
+        _fmt(dr.get("dr_ate")),
         landmarks,
         _fmt(m.get("frames_per_s"), 2),
-        f"{job.wall_s:.0f}",
+        f"{row['wall_s']:.0f}",
     ]
     return "| " + " | ".join(cells) + " |"
+
+
+def run_record(job: Job, facts: dict[str, Any] | None) -> dict[str, Any]:
+    """What the JSON report keeps of one run."""
+    return {
+        "source": job.source,
+        "scales": None if job.scales is None else list(job.scales),
+        "strategy": job.strategy,
+        "error": job.error,
+        "wall_s": job.wall_s,
+        "dead_reckoning": facts,
+        "metrics": job.result,
+    }
+
+
+def render(doc: dict[str, Any]) -> str:
+    """The markdown report of a JSON report (what ``--json`` writes)."""
+    lines = [
+        "# Robustness to wrong covariances: measurements",
+        "",
+        f"`{doc['command']}`",
+        "",
+        LEGEND,
+        "",
+        "| | |",
+        "|---|---|",
+        f"| command | `{doc['command']}` |",
+        f"| commit | `{doc['commit']}` (estimator: core/ as of `{doc['core_commit']}`) |",
+        f"| machine | {doc['machine']}; {doc['jobs']} run(s) at a time |",
+        f"| date | {doc['date']} |",
+        f"| harness time | {doc['harness_s']:.0f} s |",
+        "",
+        HEADER,
+        RULE,
+    ]
+    lines += [table_row(row) for row in doc["rows"]]
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -201,8 +263,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=ROOT / "build" / "robustness")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per command")
     ap.add_argument("--output", type=Path, help="also write the markdown report here")
-    ap.add_argument("--json", type=Path, help="write every run's metrics here")
+    ap.add_argument("--json", type=Path, help="write the JSON report (every run's metrics) here")
+    ap.add_argument(
+        "--render", type=Path, help="only render the markdown of a JSON report written before"
+    )
     args = ap.parse_args(argv)
+    if args.render is not None:
+        report = render(json.loads(args.render.read_text(encoding="utf-8")))
+        sys.stdout.write(report)
+        if args.output:
+            args.output.write_text(report, encoding="utf-8")
+        return 0
     try:
         scales = [tuple(float(x) for x in s.split(",")) for s in args.scales]
     except ValueError:
@@ -221,13 +292,13 @@ def main(argv: list[str] | None = None) -> int:
                 strict=True,
             )
         )
-    facts: dict[tuple[str, tuple[float, float]], dict[str, Any]] = {}
+    facts: dict[tuple[str, tuple[float, float] | None], dict[str, Any]] = {}
     jobs: list[Job] = []
     for (src, s), path in converted.items():
         if isinstance(path, str):  # the conversion failed
             jobs.append(Job(src, s, None, "", Path(), error=path))
             continue
-        facts[(src, s)] = file_facts(path)
+        facts[(src, s)] = source_facts(path)
         strategies: list[str | None] = [None]
         if facts[(src, s)]["has_ids"] and not args.no_oracle:
             strategies.append("oracle")
@@ -238,45 +309,33 @@ def main(argv: list[str] | None = None) -> int:
         for src in REFERENCE_SOURCES:
             metrics = args.work / f"{_slug(src)}__builtin.json"
             jobs.append(Job(src, None, None, src, metrics))
+            facts[(src, None)] = source_facts(src)
     todo = [j for j in jobs if j.error is None]
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         list(pool.map(lambda j: run_job(j, args.timeout), todo))
 
-    command = "python scripts/robustness.py " + " ".join(
+    exe = Path(sys.executable)
+    python = str(exe.relative_to(ROOT)) if exe.is_relative_to(ROOT) else "python"
+    command = f"{python} scripts/robustness.py " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
     )
-    lines = [
-        "| | |",
-        "|---|---|",
-        f"| command | `{command.strip()}` |",
-        f"| commit | `{_git_head()}` (estimator: core/ as of `{_git_head('core')}`) |",
-        f"| machine | {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"Python {platform.python_version()}; {args.jobs} run(s) at a time |",
-        f"| harness time | {time.perf_counter() - started:.0f} s |",
-        "",
-        HEADER,
-        RULE,
-    ]
-    for j in jobs:
-        lines.append(table_row(j, facts.get((j.source, j.scales), {}) if j.scales else {}))
-    report = "\n".join(lines) + "\n"
+    doc = {
+        "command": command.strip(),
+        "commit": _git_head(),
+        "core_commit": _git_head("core"),
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}",
+        "jobs": args.jobs,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "harness_s": time.perf_counter() - started,
+        "rows": [run_record(j, facts.get((j.source, j.scales))) for j in jobs],
+    }
+    report = render(doc)
     sys.stdout.write(report)
     if args.output:
         args.output.write_text(report, encoding="utf-8")
     if args.json:
-        rows = [
-            {
-                "source": j.source,
-                "scales": j.scales,
-                "strategy": j.strategy,
-                "error": j.error,
-                "wall_s": j.wall_s,
-                "dead_reckoning": facts.get((j.source, j.scales)) if j.scales else None,
-                "metrics": j.result,
-            }
-            for j in jobs
-        ]
-        args.json.write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
+        args.json.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     return 0 if all(j.error is None for j in jobs) else 1
 
 
