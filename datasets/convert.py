@@ -310,8 +310,9 @@ def convert(
         if ok < steps:
             notes.append(
                 f"{steps - ok} of {steps} odometry steps cannot be recovered from the bag's "
-                "absolute covariances (below their rounding error); the ROS 2 reader gives "
-                "them its motion model"
+                "absolute covariances (the difference falls below the reader's floor, a "
+                "fraction of the accumulated covariance); the ROS 2 reader gives them its "
+                "motion model"
             )
         if any(
             d.score is not None and abs(d.score - float(max(d.class_probs))) > 1e-12

@@ -10,9 +10,9 @@ them), so no ROS installation is needed. It holds what a ROS 2 pipeline would ha
   ``Sigma_k = Ad(Delta_k^-1) Sigma_{k-1} Ad(Delta_k^-1)^T + Q_k``, converted to the ROS
   convention (parent-frame axes, order x y z rotX rotY rotZ) by
   :func:`~.ros2.tangent_to_ros_pose_covariance`. The reader recovers ``Q_k`` as the difference
-  (its ``OdometryCovariance.AUTO``), which it can do only while ``Q_k`` stays well above the
-  rounding error of ``Sigma_k``: :func:`odometry_recoverability` counts the steps where it cannot
-  (the reader then falls back to its motion model for them).
+  (its ``OdometryCovariance.AUTO``), which it accepts only while every eigenvalue of ``Q_k``
+  stays above its floor, a fraction of ``max|Sigma_k|``: :func:`odometry_recoverability`
+  counts the steps where it does not (the reader then gives them its motion model).
 - ``/detections`` (``vision_msgs/msg/Detection3DArray``, vision_msgs 4.x, in ``base_link``): per
   detection the position as ``bbox.center.position``, one hypothesis per class of non-zero
   probability (``class_id`` = class name, ``score`` = probability) with the 3x3 covariance in the
