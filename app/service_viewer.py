@@ -46,6 +46,7 @@ class ViewerManager:
         self._port: int | None = None
         self._path: Path | None = None
         self._tail: list[str] = []
+        self._pump_thread: threading.Thread | None = None
 
     def status(self) -> dict[str, Any]:
         """``running``, the ``log`` shown, the ``port`` it serves on (the requested one unless
@@ -94,57 +95,68 @@ class ViewerManager:
         self._tail = []
         ready: dict[str, Any] = {}
         got = threading.Event()
-        threading.Thread(
+        pump = threading.Thread(
             target=self._pump, args=(proc.stdout, ready, got), name="bpda-viewer-out", daemon=True
-        ).start()
+        )
+        pump.start()
         end = time.monotonic() + self.start_timeout
         while not got.wait(0.1):
             if proc.poll() is not None or time.monotonic() > end:
                 why = "exited" if proc.poll() is not None else "did not start in time"
-                _stop_process(proc)
+                _stop_process(proc, pump)
                 raise ViewerStartError(
                     f"the viewer {why} for {name!r}: " + " | ".join(self._tail[-8:])
                 )
         self._proc, self._log, self._path, self._port = proc, name, path, int(ready["port"])
+        self._pump_thread = pump
 
     def _pump(self, stream: IO[str] | None, ready: dict[str, Any], got: threading.Event) -> None:
         """Read the child's output: the ready line, then pass the rest on to our stderr."""
         if stream is None:
             return
-        for line in stream:
-            text = line.rstrip("\n")
-            if not got.is_set() and text.startswith("{"):
-                with contextlib.suppress(ValueError):
-                    ready.update(json.loads(text))
-                    got.set()
-                    continue
-            self._tail = [*self._tail[-19:], text]
-            print(f"viewer: {text}", file=sys.stderr, flush=True)
+        with contextlib.suppress(OSError, ValueError):  # closed by _stop_process
+            for line in stream:
+                text = line.rstrip("\n")
+                if not got.is_set() and text.startswith("{"):
+                    with contextlib.suppress(ValueError):
+                        ready.update(json.loads(text))
+                        got.set()
+                        continue
+                self._tail = [*self._tail[-19:], text]
+                print(f"viewer: {text}", file=sys.stderr, flush=True)
 
     def _stop_locked(self) -> None:
         proc, self._proc, self._log, self._port, self._path = self._proc, None, None, None, None
+        pump, self._pump_thread = self._pump_thread, None
         if proc is not None:
-            _stop_process(proc)
+            _stop_process(proc, pump)
 
 
-def _stop_process(proc: subprocess.Popen[str]) -> None:
-    """Close the child's stdin (it stops cleanly), then SIGTERM, then SIGKILL its group."""
+def _stop_process(proc: subprocess.Popen[str], pump: threading.Thread | None = None) -> None:
+    """Close the child's stdin (it stops cleanly), then SIGTERM, then SIGKILL its group;
+    then let ``pump`` read the rest of the child's output and close that pipe too (each
+    restart of the viewer would otherwise leave an open file behind)."""
     if proc.stdin is not None:
         with contextlib.suppress(OSError):
             proc.stdin.close()
     try:
         proc.wait(STOP_TIMEOUT_S)
-        return
     except subprocess.TimeoutExpired:
-        pass
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, sig)
-        try:
-            proc.wait(3.0)
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, sig)
+            try:
+                proc.wait(3.0)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+    if pump is not None:
+        pump.join(STOP_TIMEOUT_S)  # the output ends when the child (and its group) has
+        if pump.is_alive():  # a grandchild holds the pipe: closing would wait for the read
             return
-        except subprocess.TimeoutExpired:
-            continue
+    if proc.stdout is not None:
+        with contextlib.suppress(OSError):
+            proc.stdout.close()
 
 
 # ----------------------------------------------------------------------------- the child
