@@ -283,16 +283,18 @@ class RunManager:
                 job.cancel_requested = True
                 job.cancel_event.set()
             monitors = list(self._monitors)
+            procs = [job.process for job in running if job.process is not None]
         end = time.monotonic() + timeout
-        for job in running:
-            job.process.join(max(0.0, end - time.monotonic()))
-            if job.process.is_alive():
-                job.process.terminate()
-                job.process.join(2.0)
-            if job.process.is_alive():
-                job.process.kill()
+        for proc in procs:
+            with contextlib.suppress(ValueError):  # closed: its monitor has released it
+                proc.join(max(0.0, end - time.monotonic()))
+                if proc.is_alive():
+                    proc.terminate()
+                    proc.join(2.0)
+                if proc.is_alive():
+                    proc.kill()
         for t in monitors:
-            t.join(2.0)
+            t.join(12.0)  # a monitor joins its worker (10 s at most) and releases it
 
     # -- internals -------------------------------------------------------------------------
 
@@ -363,7 +365,23 @@ class RunManager:
             conn.close()
         job.process.join(10.0)
         self._settle(job, outcome)
+        self._release(job)
         self._schedule()
+
+    def _release(self, job: RunJob) -> None:
+        """Free what a finished run's worker held in this process: the process object (its
+        sentinel), and the stop flag (named semaphores, which a server must unlink itself:
+        the resource tracker reports the ones left as leaked)."""
+        with self._lock:
+            proc, job.process = job.process, None
+            job.cancel_event = None
+        if proc is None:
+            return
+        if proc.is_alive():  # the pipe closed but the process did not end: it must
+            proc.kill()
+            proc.join(5.0)
+        with contextlib.suppress(ValueError):  # still running after SIGKILL: leave it
+            proc.close()
 
     def _settle(self, job: RunJob, outcome: tuple[Any, ...] | None) -> None:
         state, metrics, error = RunState.FAILED, None, None
@@ -394,9 +412,10 @@ class RunManager:
     def _enforce_cancel(self, proc: Any) -> None:
         if proc is None:
             return
-        proc.join(self.cancel_grace_s)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(2.0)
-        if proc.is_alive():
-            proc.kill()
+        with contextlib.suppress(ValueError):  # closed: its monitor has released it
+            proc.join(self.cancel_grace_s)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(2.0)
+            if proc.is_alive():
+                proc.kill()
