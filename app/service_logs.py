@@ -22,6 +22,7 @@ import os
 import re
 import secrets
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -44,6 +45,17 @@ OPEN_LOGS: Final = 8
 FRAME_CACHE_BYTES: Final = 64 * 1024 * 1024
 """Encoded frame states kept (a log never changes once it has its name, so a frame's JSON
 can be served again as it is; encoding one costs ~10 ms of CPU for ``sim:office``)."""
+WRITER_QUIET_S: Final = 10.0
+"""A file that is not a finished run log (no summary, or not readable) and was modified less
+than this long ago may still have a writer appending to it (``bpda-slam run --log`` into
+the directory, a copy in progress): what is read of it is answered but not cached."""
+RACY_S: Final = 2.0
+"""Nothing read from a file modified less than this long ago is cached, finished or not: a
+change within the file system's timestamp granularity can leave its identity as it was
+(git's "racily clean" entries)."""
+
+FileKey = tuple[int, int, int, int, int]
+"""A file's identity: device, inode, size, modification and change time (ns)."""
 
 
 class LogStoreError(Exception):
@@ -222,7 +234,7 @@ def frame_dict(state: Any, num_frames: int, trajectory: bool = True) -> dict[str
 @dataclass
 class _OpenLog:
     log: Any
-    key: tuple[int, int, int]
+    key: FileKey
     lock: threading.Lock
     closed: bool = False
 
@@ -234,15 +246,22 @@ class _OpenLog:
 
 class LogStore:
     """The logs directory ``root``: listing with cached summaries, safe paths, uploads, and
-    random access into run logs (a few kept open, each behind its own lock: the reader's
-    chunk cache is not thread-safe)."""
+    random access into run logs (a few kept open, each behind its own lock).
+
+    Every cache (summaries, open logs, encoded frames) is keyed by the file's identity
+    (:data:`FileKey`) taken before the read, and filled only when the identity taken after
+    the read is the same: a result computed from a file that changed while it was read, or
+    from a file that may still be being written (:data:`WRITER_QUIET_S`), is answered but
+    never served again. Concurrent first requests for one file's summary wait for a single
+    read of it instead of reading it once each."""
 
     def __init__(self, root: str | os.PathLike[str], max_upload_bytes: int) -> None:
         self.root = Path(root).expanduser().resolve()
         self.root.mkdir(parents=True, exist_ok=True)
         self.max_upload_bytes = int(max_upload_bytes)
         self._lock = threading.Lock()
-        self._infos: dict[str, tuple[tuple[int, int, int], dict[str, Any]]] = {}
+        self._infos: dict[str, tuple[FileKey, dict[str, Any]]] = {}
+        self._reading: dict[str, threading.Lock] = {}
         self._open: OrderedDict[str, _OpenLog] = OrderedDict()
         self._frames: OrderedDict[tuple[Any, ...], bytes] = OrderedDict()
         self._frames_bytes = 0
@@ -295,27 +314,43 @@ class LogStore:
     # -- summaries --------------------------------------------------------------------------
 
     @staticmethod
-    def _key(p: Path) -> tuple[int, int, int]:
+    def _key(p: Path) -> FileKey:
         st = p.stat()
-        return (st.st_ino, st.st_size, st.st_mtime_ns)
+        return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
-    def info(self, name: str) -> dict[str, Any]:
-        """What the listing shows of one log (cached until the file changes): ``name``,
-        ``kind`` (``runlog``, ``scenario`` or ``invalid``), ``strategy``, ``dataset``,
-        ``frames``, ``complete``, ``metrics``, ``size``, ``created``, ``error``; the full
-        summary (configuration included) is under ``_detail``."""
-        p = self.path(name)
-        key = self._key(p)
+    def _reading_lock(self, name: str) -> threading.Lock:
+        """The lock that makes concurrent first reads of ``name`` wait for one read."""
+        with self._lock:
+            return self._reading.setdefault(name, threading.Lock())
+
+    def _cached_info(self, name: str, key: FileKey) -> dict[str, Any] | None:
         with self._lock:
             hit = self._infos.get(name)
-        if hit is not None and hit[0] == key:
-            return hit[1]
-        info = self._describe(name, p, key)
-        with self._lock:
-            self._infos[name] = (key, info)
+        return hit[1] if hit is not None and hit[0] == key else None
+
+    def info(self, name: str) -> dict[str, Any]:
+        """What the listing shows of one log (cached while the file stays the same, see the
+        class docstring): ``name``, ``kind`` (``runlog``, ``scenario`` or ``invalid``),
+        ``strategy``, ``dataset``, ``frames``, ``complete``, ``metrics``, ``size``,
+        ``created``, ``error``; the full summary (configuration included) is under
+        ``_detail``."""
+        p = self.path(name)
+        key = self._key(p)
+        info = self._cached_info(name, key)
+        if info is not None:
+            return info
+        with self._reading_lock(name):  # one read at a time; the others then find it cached
+            key = self._key(p)
+            info = self._cached_info(name, key)
+            if info is not None:
+                return info
+            info = self._describe(name, p, key)
+            if self._key(p) == key and not _may_be_written(info, key):
+                with self._lock:
+                    self._infos[name] = (key, info)
         return info
 
-    def _describe(self, name: str, p: Path, key: tuple[int, int, int]) -> dict[str, Any]:
+    def _describe(self, name: str, p: Path, key: FileKey) -> dict[str, Any]:
         from bpda_slam.datasets.runlog import RunLogError, summarize_log
         from bpda_slam.datasets.scenario import ScenarioError, read_scenario
 
@@ -327,8 +362,8 @@ class LogStore:
             "frames": None,
             "complete": None,
             "metrics": None,
-            "size": key[1],
-            "created": _iso(key[2] / 1e9),
+            "size": key[2],
+            "created": _iso(key[3] / 1e9),
             "error": None,
         }
         try:
@@ -367,9 +402,14 @@ class LogStore:
         return base
 
     def listing(self) -> list[dict[str, Any]]:
-        """:meth:`info` of every log, newest first."""
+        """:meth:`info` of every log, newest first (summaries of files that are gone are
+        dropped from the cache)."""
         out = []
-        for name in self.names():
+        names = self.names()
+        with self._lock:
+            for gone in set(self._infos) - set(names):
+                del self._infos[gone]
+        for name in names:
             with contextlib.suppress(LogStoreError, OSError):
                 info = self.info(name)
                 out.append({k: v for k, v in info.items() if not k.startswith("_")})
@@ -384,8 +424,10 @@ class LogStore:
         out["config"] = (info.get("_detail") or {}).get("config")
         return out
 
-    def require_runlog(self, name: str) -> Path:
-        info = self.info(name)
+    def require_runlog(self, name: str, info: dict[str, Any] | None = None) -> Path:
+        """The path of run log ``name`` (:class:`WrongKind` for a scenario or an unreadable
+        file); ``info`` is its :meth:`info` when the caller has it already."""
+        info = self.info(name) if info is None else info
         if info["kind"] != "runlog":
             what = "a scenario" if info["kind"] == "scenario" else "not readable"
             raise WrongKind(f"log {name!r} is {what}, not a run log" + _colon(info["error"]))
@@ -394,10 +436,13 @@ class LogStore:
     # -- random access ----------------------------------------------------------------------
 
     @contextlib.contextmanager
-    def _opened(self, name: str) -> Iterator[Any]:
+    def _opened(self, name: str) -> Iterator[tuple[Any, FileKey]]:
+        """The open run log ``name`` and the file identity it was opened at (kept open for
+        the next request only when the file did not change while it was opened)."""
         from bpda_slam.datasets.runlog import open_log
 
-        p = self.require_runlog(name)
+        info = self.info(name)
+        p = self.require_runlog(name, info)
         key = self._key(p)
         with self._lock:
             entry = self._open.get(name)
@@ -405,26 +450,41 @@ class LogStore:
                 self._open.move_to_end(name)
             else:
                 entry = None
+        keep = True
         if entry is None:
-            entry = _OpenLog(open_log(p), key, threading.Lock())
-            with self._lock:
-                old = self._open.pop(name, None)
-                self._open[name] = entry
-                evicted = [old] if old is not None else []
-                while len(self._open) > OPEN_LOGS:
-                    evicted.append(self._open.popitem(last=False)[1])
-            for e in evicted:
-                e.close()
-        with entry.lock:
-            if entry.closed:  # evicted by another request in the meantime
-                entry.log, entry.closed = open_log(p), False
-            yield entry.log
+            with self._reading_lock(name):  # one opening at a time; the others reuse it
+                with self._lock:
+                    entry = self._open.get(name)
+                    if entry is not None and entry.key != key:
+                        entry = None
+                if entry is None:
+                    entry = _OpenLog(open_log(p), key, threading.Lock())
+                    keep = self._key(p) == key and not _may_be_written(info, key)
+                    if keep:
+                        with self._lock:
+                            old = self._open.pop(name, None)
+                            self._open[name] = entry
+                            evicted = [old] if old is not None else []
+                            while len(self._open) > OPEN_LOGS:
+                                evicted.append(self._open.popitem(last=False)[1])
+                        for e in evicted:
+                            e.close()
+        try:
+            with entry.lock:
+                if entry.closed:  # evicted by another request in the meantime
+                    entry.log, entry.closed = open_log(p), False
+                yield entry.log, entry.key
+        finally:
+            if not keep:  # changed while it was opened, or still being written
+                entry.close()
 
     def frame_json(self, name: str, frame: int, trajectory: bool = True) -> bytes:
         """JSON of what the estimator held at ``frame`` (:func:`frame_dict`), from a cache
-        of recently served frames (keyed by the file's identity, so a replaced file is never
-        served from it)."""
-        key = (name, self._key(self.require_runlog(name)), int(frame), bool(trajectory))
+        of recently served frames (keyed by the file's identity before and after the read,
+        so a replaced or growing file is never served from it)."""
+        info = self.info(name)
+        p = self.require_runlog(name, info)
+        key = (name, self._key(p), int(frame), bool(trajectory))
         with self._lock:
             body = self._frames.get(key)
             if body is not None:
@@ -432,7 +492,7 @@ class LogStore:
                 self.frame_cache_hits += 1
                 return body
             self.frame_cache_misses += 1
-        with self._opened(name) as log:
+        with self._opened(name) as (log, opened_at):
             n = log.num_frames
             if not 0 <= frame < n:
                 raise LogNotFound(
@@ -444,13 +504,19 @@ class LogStore:
         out = frame_dict(state, n, trajectory)
         out["log"] = name
         body = dumps(out)
-        with self._lock:
-            if key not in self._frames:
-                self._frames[key] = body
-                self._frames_bytes += len(body)
-            while self._frames_bytes > FRAME_CACHE_BYTES and self._frames:
-                self._frames_bytes -= len(self._frames.popitem(last=False)[1])
+        if opened_at == key[1] == self._key(p) and not _may_be_written(info, key[1]):
+            with self._lock:
+                if key not in self._frames:
+                    self._frames[key] = body
+                    self._frames_bytes += len(body)
+                while self._frames_bytes > FRAME_CACHE_BYTES and self._frames:
+                    self._frames_bytes -= len(self._frames.popitem(last=False)[1])
         return body
+
+    def cached_summaries(self) -> list[str]:
+        """The names whose summaries (:meth:`info`) are cached, sorted."""
+        with self._lock:
+            return sorted(self._infos)
 
     def cache_stats(self) -> dict[str, int]:
         with self._lock:
@@ -464,7 +530,7 @@ class LogStore:
     def associations(self, name: str, ambiguous: bool, limit: int, offset: int) -> dict[str, Any]:
         """A page of the log's association records in frame order (only the ambiguous ones
         with ``ambiguous``), and how many there are in all."""
-        with self._opened(name) as log:
+        with self._opened(name) as (log, _):
             counts = log.counts
             total = counts["ambiguous"] if ambiguous else counts["detections"]
             items = [
@@ -543,6 +609,15 @@ class LogStore:
             what = "run log" if kind == "runlog" else kind
             raise InvalidUpload(f"{label}: the {what} has no complete frame")
         return {"kind": kind, "frames": frames, "truncated": _strip_path(truncated, p, label)}
+
+
+def _may_be_written(info: dict[str, Any], key: FileKey) -> bool:
+    """Whether what was read of a file (described by ``info``, identity ``key``) may not be
+    final: it was modified within :data:`RACY_S`, or it is not a finished run log or a
+    readable scenario and was modified within :data:`WRITER_QUIET_S`."""
+    age = time.time() - max(key[3], key[4]) / 1e9
+    finished = info["kind"] == "scenario" or (info["kind"] == "runlog" and info["complete"])
+    return age < RACY_S or (not finished and age < WRITER_QUIET_S)
 
 
 def _colon(text: str | None) -> str:
