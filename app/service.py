@@ -19,20 +19,25 @@ maps HTTP onto them. Errors are ``{"detail": "<what is wrong>"}`` with a 4xx sta
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import math
 import os
 import threading
-from collections.abc import AsyncIterator, Awaitable, Callable
-from dataclasses import dataclass
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator, Mapping
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Annotated, Any, Final, Literal
+from typing import Annotated, Any, ClassVar, Final, Literal
 
+import h11
 from fastapi import APIRouter, FastAPI, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from .service_logs import (
     NAME_RULE,
@@ -50,10 +55,64 @@ STATIC: Final = Path(__file__).resolve().parent / "static"
 DEFAULT_MAX_UPLOAD_MB: Final = 512.0
 MULTIPART_SLACK: Final = 64 * 1024
 """Bytes of multipart framing allowed beyond the upload limit."""
-DRAIN_CAP: Final = 64 * 1024 * 1024
-"""An oversized body up to this size is read to its end (so that the client sees the 413);
-beyond it the connection is closed."""
 MAX_PAGE: Final = 1000
+CLOSE: Final = {"Connection": "close"}
+"""Headers of an answer given before the request body was read to its end: the connection is
+closed after it (see :class:`GuardedH11Protocol`)."""
+ENV_PREFIX: Final = "BPDA_SLAM_"
+
+
+class SettingsError(ValueError):
+    """A service setting (a connection limit from the environment, ...) is not valid."""
+
+
+@dataclass(frozen=True)
+class ConnectionLimits:
+    """How long the server waits for a client, per connection (``docs/service.md``, "Limits
+    and timeouts"). Every duration is in seconds; each field can be set from the environment
+    of ``bpda-slam serve`` as ``BPDA_SLAM_<FIELD NAME IN CAPITALS>``."""
+
+    keep_alive_s: float = 5.0
+    """An idle keep-alive connection (between requests) is closed after this."""
+    header_timeout_s: float = 10.0
+    """The request line and headers must have arrived this long after the connection opened
+    (or after the previous answer on it); else 408 and the connection is closed."""
+    body_grace_s: float = 10.0
+    """The request body may start this late ..."""
+    body_min_bytes_per_s: float = 64 * 1024
+    """... and must then arrive at this average rate at least: a body of ``n`` bytes has
+    ``body_grace_s + n / body_min_bytes_per_s`` in all; a slower one is answered 408 (while
+    no answer has started) and its connection is closed."""
+    linger_s: float = 2.0
+    """After an answer given before the body was read to its end (413, 408, a refused
+    name), the rest of the body is read and dropped for at most this long before the
+    connection is closed, so that a client still sending reads the answer instead of a
+    reset connection."""
+    linger_bytes: int = 64 * 1024 * 1024
+    """... and at most this many bytes of it."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise SettingsError(f"connection limit {f.name} must be > 0, got {value!r}")
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None) -> ConnectionLimits:
+        """The defaults, with every ``BPDA_SLAM_<FIELD>`` set in ``environ`` (default: the
+        process's environment) taken instead."""
+        env = os.environ if environ is None else environ
+        limits = cls()
+        changes: dict[str, Any] = {}
+        for f in fields(cls):
+            key = ENV_PREFIX + f.name.upper()
+            if key in env:
+                kind = type(getattr(limits, f.name))
+                try:
+                    changes[f.name] = kind(env[key])
+                except ValueError:
+                    raise SettingsError(f"{key}={env[key]!r} is not a number") from None
+        return replace(limits, **changes)
 
 
 @dataclass(frozen=True)
@@ -70,6 +129,7 @@ class ServiceSettings:
     max_upload_bytes: int = int(DEFAULT_MAX_UPLOAD_MB * 1024 * 1024)
     open_latest: bool = True
     """Show the newest run log in the viewer when the server starts."""
+    limits: ConnectionLimits = field(default_factory=ConnectionLimits)
 
 
 # ----------------------------------------------------------------------------- API models
@@ -338,8 +398,10 @@ def _unprocessable(message: str) -> HTTPException:
     return HTTPException(status_code=422, detail=message)
 
 
-def _http(exc: LogStoreError) -> HTTPException:
-    return HTTPException(status_code=exc.status, detail=str(exc))
+def _http(exc: LogStoreError, close: bool = False) -> HTTPException:
+    """The HTTP error of ``exc``; ``close``: the request body has not been read to its end,
+    so the connection is closed after the answer (:data:`CLOSE`)."""
+    return HTTPException(status_code=exc.status, detail=str(exc), headers=CLOSE if close else None)
 
 
 def _viewer_status(service: Service, request: Request) -> dict[str, Any]:
@@ -384,15 +446,216 @@ class _LimitedBody:
             self.ended = True
         return message
 
-    async def drain(self) -> None:
-        """Read what is left of the body (up to :data:`DRAIN_CAP`) and drop it, so that the
-        client, still sending, gets to read the answer."""
-        while not self.ended and self.seen <= DRAIN_CAP:
-            message = await self._receive()
-            if message.get("type") != "http.request":
-                return
-            self.seen += len(message.get("body", b""))
-            self.ended = not message.get("more_body", False)
+
+# ----------------------------------------------------------------------------- connections
+
+_TIMEOUT_BODY: Final = b"the request did not arrive in time\n"
+_TIMEOUT_RESPONSE: Final = (
+    b"HTTP/1.1 408 Request Timeout\r\ncontent-type: text/plain; charset=utf-8\r\n"
+    b"connection: close\r\ncontent-length: %d\r\n\r\n%s" % (len(_TIMEOUT_BODY), _TIMEOUT_BODY)
+)
+_MIN_CHECK_S: Final = 0.1
+"""The body-rate check runs at most this often on one connection."""
+
+
+class _LingeringTransport:
+    """The connection's transport as uvicorn's protocol sees it: :meth:`close` while the
+    request body is still arriving half-closes instead (the answer is sent, then FIN) and
+    lets :class:`GuardedH11Protocol` drop what still arrives, for a bounded time, before
+    the socket is closed. Closing a socket with unread data makes the kernel reset the
+    connection, which can destroy the answer before the client reads it."""
+
+    def __init__(self, transport: asyncio.Transport, protocol: GuardedH11Protocol) -> None:
+        self._transport = transport
+        self._protocol = protocol
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._transport, name)
+
+    def close(self) -> None:
+        if self._protocol.lingering or self._transport.is_closing():
+            return
+        if self._protocol.body_unread() and self._transport.can_write_eof():
+            self._protocol.start_lingering()
+        else:
+            self._transport.close()
+
+    def is_closing(self) -> bool:
+        return self._protocol.lingering or self._transport.is_closing()
+
+
+class GuardedH11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with the deadlines of :class:`ConnectionLimits` on each
+    connection: headers within ``header_timeout_s``, the body at ``body_min_bytes_per_s``
+    after ``body_grace_s``, and a lingering close after an early answer.
+
+    The deadlines live here, at the connection, and not around the application's ASGI
+    ``receive``: a client that never completes its headers never reaches the application,
+    and a body the application does not read (an early 413) must be timed all the same.
+    The time the server itself stops reading (uvicorn's flow control while the application
+    is busy) is not counted against the client. ``limits`` is set on a subclass by
+    :func:`guarded_protocol`."""
+
+    limits: ClassVar[ConnectionLimits] = ConnectionLimits()
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.lingering = False
+        self._header_timer: asyncio.TimerHandle | None = None
+        self._body_timer: asyncio.TimerHandle | None = None
+        self._linger_timer: asyncio.TimerHandle | None = None
+        self._body_start = 0.0
+        self._body_bytes = 0
+        self._body_paused_s = 0.0
+        self._body_checked = 0.0
+        self._dropped = 0
+
+    # -- uvicorn's hooks ---------------------------------------------------------------------
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self.transport = _LingeringTransport(transport, self)  # type: ignore[assignment]
+        self._arm_header_timer()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._cancel_timers()
+        super().connection_lost(exc)
+
+    def data_received(self, data: bytes) -> None:
+        if self.lingering:  # the answer is out: drop the rest of the body
+            self._dropped += len(data)
+            if self._dropped > self.limits.linger_bytes:
+                self._close_now()
+            return
+        if self._body_timer is not None:
+            self._body_bytes += len(data)
+        super().data_received(data)
+
+    def eof_received(self) -> bool | None:
+        return None  # the transport closes (after our answer, if one is being written)
+
+    def handle_events(self) -> None:
+        super().handle_events()
+        self._follow_request_state()
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        if not self.transport.is_closing():
+            self._follow_request_state()
+
+    # -- the deadlines -------------------------------------------------------------------------
+
+    def body_unread(self) -> bool:
+        """Whether the client may still be sending the current request's body."""
+        return self.conn.their_state is h11.SEND_BODY
+
+    def start_lingering(self) -> None:
+        self.lingering = True
+        self._cancel_timers()
+        self.flow.resume_reading()
+        raw = self._raw_transport()
+        raw.write_eof()
+        self._linger_timer = self.loop.call_later(self.limits.linger_s, self._close_now)
+
+    def _raw_transport(self) -> asyncio.Transport:
+        t = self.transport
+        return t._transport if isinstance(t, _LingeringTransport) else t
+
+    def _close_now(self) -> None:
+        self._cancel_timers()
+        raw = self._raw_transport()
+        if not raw.is_closing():
+            raw.close()
+
+    def _cancel_timers(self) -> None:
+        for name in ("_header_timer", "_body_timer", "_linger_timer"):
+            timer = getattr(self, name)
+            if timer is not None:
+                timer.cancel()
+                setattr(self, name, None)
+
+    def _arm_header_timer(self) -> None:
+        if self._header_timer is None:
+            self._header_timer = self.loop.call_later(
+                self.limits.header_timeout_s, self._timed_out, "headers"
+            )
+
+    def _follow_request_state(self) -> None:
+        """Arm or cancel the deadlines after h11 has moved: waiting for a request (headers
+        deadline), receiving a body (rate deadline), or neither."""
+        state = self.conn.their_state
+        if state is h11.IDLE:
+            self._arm_header_timer()
+            return
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+            self._header_timer = None
+        if state is h11.SEND_BODY:
+            if self._body_timer is None:
+                now = self.loop.time()
+                self._body_start = self._body_checked = now
+                self._body_bytes, self._body_paused_s = 0, 0.0
+                self._body_timer = self.loop.call_later(self._body_wait(), self._check_body)
+        elif self._body_timer is not None:
+            self._body_timer.cancel()
+            self._body_timer = None
+
+    def _body_wait(self) -> float:
+        """Seconds until the body received so far falls below the minimum rate."""
+        lim = self.limits
+        due = (
+            self._body_start
+            + self._body_paused_s
+            + lim.body_grace_s
+            + self._body_bytes / lim.body_min_bytes_per_s
+        )
+        return max(due - self.loop.time(), _MIN_CHECK_S)
+
+    def _check_body(self) -> None:
+        self._body_timer = None
+        if self.conn.their_state is not h11.SEND_BODY or self.lingering:
+            return
+        now = self.loop.time()
+        if self.flow.read_paused:  # the server is not reading: not the client's time
+            self._body_paused_s += now - self._body_checked
+        self._body_checked = now
+        lim = self.limits
+        allowed = now - self._body_start - self._body_paused_s - lim.body_grace_s
+        if self.flow.read_paused or self._body_bytes >= allowed * lim.body_min_bytes_per_s:
+            self._body_timer = self.loop.call_later(self._body_wait(), self._check_body)
+            return
+        self._timed_out("body")
+
+    def _timed_out(self, phase: str) -> None:
+        """Answer 408 where an answer can still be sent, then close the connection."""
+        if phase == "headers":
+            self._header_timer = None
+        raw = self._raw_transport()
+        if raw.is_closing() or self.lingering:
+            return
+        cycle = self.cycle
+        if phase == "headers":
+            can_answer = self.conn.their_state is h11.IDLE and self.conn.our_state is h11.IDLE
+        else:
+            can_answer = cycle is not None and not cycle.response_started
+        if can_answer:
+            if cycle is not None and not cycle.response_complete:
+                cycle.response_started = True
+            raw.write(_TIMEOUT_RESPONSE)
+        if cycle is not None and not cycle.response_complete:
+            cycle.disconnected = True  # the application's next receive() is a disconnect
+            cycle.message_event.set()
+        self.logger.info(
+            "%s: closed a connection whose request %s did not arrive in time",
+            f"{self.client[0]}:{self.client[1]}" if self.client else "client",
+            "headers" if phase == "headers" else "body",
+        )
+        self._close_now()
+
+
+def guarded_protocol(limits: ConnectionLimits) -> type[GuardedH11Protocol]:
+    """A :class:`GuardedH11Protocol` with ``limits``, for ``uvicorn.run(http=...)``."""
+    return type("GuardedH11Protocol", (GuardedH11Protocol,), {"limits": limits})
 
 
 UPLOAD_DOC: Final[dict[str, Any]] = {
@@ -505,17 +768,14 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         slack = MULTIPART_SLACK if multipart else 0
         too_large = UploadTooLarge(f"the upload is larger than the limit of {limit} bytes")
         declared = request.headers.get("content-length")
-        body = _LimitedBody(request.receive, limit + slack)
         if declared is not None and declared.isdigit() and int(declared) > limit + slack:
-            body.limit = DRAIN_CAP
-            await body.drain()
-            raise _http(too_large)
+            raise _http(too_large, close=True)  # at once, without reading the body
+        body = _LimitedBody(request.receive, limit + slack)
         if name is not None:
             try:
                 _check_new_name(store, name)
-            except HTTPException:
-                await body.drain()
-                raise
+            except HTTPException as exc:
+                raise HTTPException(exc.status_code, exc.detail, headers=CLOSE) from None
         fd, part = store.new_part(".upload-")
         try:
             try:
@@ -523,8 +783,9 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                     request, body, fd, limit, multipart
                 )
             except _BodyTooLarge:
-                await body.drain()
-                raise _http(too_large) from None
+                raise _http(too_large, close=True) from None
+            except ClientDisconnect:  # gone, or dropped for sending too slowly: no answer
+                return Response(status_code=408)  # type: ignore[return-value]
             os.fsync(fd)
             os.close(fd)
             fd = -1
@@ -755,10 +1016,14 @@ def serve(
     max_runs: int = 1,
     max_upload_mb: float = DEFAULT_MAX_UPLOAD_MB,
     open_latest: bool = True,
+    limits: ConnectionLimits | None = None,
 ) -> None:
-    """Run the service with uvicorn until interrupted (``bpda-slam serve``)."""
+    """Run the service with uvicorn until interrupted (``bpda-slam serve``). ``limits``
+    default to :meth:`ConnectionLimits.from_env`: the defaults, or ``BPDA_SLAM_*``
+    variables of the environment."""
     import uvicorn
 
+    limits = ConnectionLimits.from_env() if limits is None else limits
     settings = ServiceSettings(
         logs_dir=Path(logs_dir),
         host=host,
@@ -767,6 +1032,7 @@ def serve(
         max_runs=max_runs,
         max_upload_bytes=int(max_upload_mb * 1024 * 1024),
         open_latest=open_latest,
+        limits=limits,
     )
     app = create_app(settings)
     print(
@@ -775,7 +1041,45 @@ def serve(
         "at once)",
         flush=True,
     )
-    uvicorn.run(app, host=host, port=port, log_level="info", timeout_graceful_shutdown=5)
+    with _sigterm_as_interrupt():
+        uvicorn.run(
+            app,
+            host=host,
+            port=port,
+            log_level="info",
+            timeout_graceful_shutdown=5,
+            timeout_keep_alive=limits.keep_alive_s,  # type: ignore[arg-type]
+            http=guarded_protocol(limits),
+        )
 
 
-__all__ = ["Service", "ServiceSettings", "create_app", "serve"]
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Let SIGTERM (``kill``, ``docker stop``) end the server like Ctrl+C and return
+    normally. uvicorn shuts down gracefully on either signal, then raises it again with the
+    handler that was there before; left at its default, SIGTERM would then kill the process
+    before its exit handlers run, and what they clean up (the named semaphores of the run
+    workers' stop flags, ...) would be left behind."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        yield
+    except KeyboardInterrupt:
+        pass  # the graceful shutdown has run: stopping is what was asked
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+__all__ = [
+    "ConnectionLimits",
+    "GuardedH11Protocol",
+    "Service",
+    "ServiceSettings",
+    "create_app",
+    "guarded_protocol",
+    "serve",
+]
