@@ -25,7 +25,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
 from typing import Any, Final
@@ -50,9 +50,9 @@ WRITER_QUIET_S: Final = 10.0
 than this long ago may still have a writer appending to it (``bpda-slam run --log`` into
 the directory, a copy in progress): what is read of it is answered but not cached."""
 RACY_S: Final = 2.0
-"""Nothing read from a file modified less than this long ago is cached, finished or not: a
-change within the file system's timestamp granularity can leave its identity as it was
-(git's "racily clean" entries)."""
+"""Nothing read from a file whose modification time is less than this long ago is cached,
+finished or not: a change within the file system's timestamp granularity can leave its
+identity as it was (git's "racily clean" entries)."""
 
 FileKey = tuple[int, int, int, int, int]
 """A file's identity: device, inode, size, modification and change time (ns)."""
@@ -244,6 +244,15 @@ class _OpenLog:
             self.log.close()
 
 
+@dataclass
+class _Flight:
+    """A summary being read: requests for the same file identity wait for it and share it."""
+
+    key: FileKey
+    done: threading.Event = field(default_factory=threading.Event)
+    info: dict[str, Any] | None = None
+
+
 class LogStore:
     """The logs directory ``root``: listing with cached summaries, safe paths, uploads, and
     random access into run logs (a few kept open, each behind its own lock).
@@ -251,9 +260,9 @@ class LogStore:
     Every cache (summaries, open logs, encoded frames) is keyed by the file's identity
     (:data:`FileKey`) taken before the read, and filled only when the identity taken after
     the read is the same: a result computed from a file that changed while it was read, or
-    from a file that may still be being written (:data:`WRITER_QUIET_S`), is answered but
-    never served again. Concurrent first requests for one file's summary wait for a single
-    read of it instead of reading it once each."""
+    from a file that may still be being written (:data:`RACY_S`, :data:`WRITER_QUIET_S`), is
+    answered but never served again. Concurrent first requests for one file's summary share
+    a single read of it, and concurrent first requests for its frames a single opening."""
 
     def __init__(self, root: str | os.PathLike[str], max_upload_bytes: int) -> None:
         self.root = Path(root).expanduser().resolve()
@@ -262,6 +271,7 @@ class LogStore:
         self._lock = threading.Lock()
         self._infos: dict[str, tuple[FileKey, dict[str, Any]]] = {}
         self._reading: dict[str, threading.Lock] = {}
+        self._flights: dict[str, _Flight] = {}
         self._open: OrderedDict[str, _OpenLog] = OrderedDict()
         self._frames: OrderedDict[tuple[Any, ...], bytes] = OrderedDict()
         self._frames_bytes = 0
@@ -339,15 +349,28 @@ class LogStore:
         info = self._cached_info(name, key)
         if info is not None:
             return info
-        with self._reading_lock(name):  # one read at a time; the others then find it cached
-            key = self._key(p)
-            info = self._cached_info(name, key)
-            if info is not None:
-                return info
+        with self._lock:
+            flight = self._flights.get(name)
+            leader = flight is None or flight.key != key
+            if leader:
+                flight = self._flights[name] = _Flight(key)
+        assert flight is not None
+        if not leader:  # a read of the same file (same identity) is under way: share it
+            flight.done.wait()
+            if flight.info is not None:
+                return flight.info
+            return self._describe(name, p, key)  # the shared read failed: read it here
+        try:
             info = self._describe(name, p, key)
             if self._key(p) == key and not _may_be_written(info, key):
                 with self._lock:
                     self._infos[name] = (key, info)
+            flight.info = info
+        finally:
+            flight.done.set()
+            with self._lock:
+                if self._flights.get(name) is flight:
+                    del self._flights[name]
         return info
 
     def _describe(self, name: str, p: Path, key: FileKey) -> dict[str, Any]:
@@ -615,7 +638,7 @@ def _may_be_written(info: dict[str, Any], key: FileKey) -> bool:
     """Whether what was read of a file (described by ``info``, identity ``key``) may not be
     final: it was modified within :data:`RACY_S`, or it is not a finished run log or a
     readable scenario and was modified within :data:`WRITER_QUIET_S`."""
-    age = time.time() - max(key[3], key[4]) / 1e9
+    age = time.time() - key[3] / 1e9
     finished = info["kind"] == "scenario" or (info["kind"] == "runlog" and info["complete"])
     return age < RACY_S or (not finished and age < WRITER_QUIET_S)
 
