@@ -79,7 +79,7 @@ class ConnectionLimits:
     (or after the previous answer on it); else 408 and the connection is closed."""
     body_grace_s: float = 10.0
     """The request body may start this late ..."""
-    body_min_bytes_per_s: float = 64 * 1024
+    body_min_bytes_per_s: float = 64 * 1024.0
     """... and must then arrive at this average rate at least: a body of ``n`` bytes has
     ``body_grace_s + n / body_min_bytes_per_s`` in all; a slower one is answered 408 (while
     no answer has started) and its connection is closed."""
@@ -107,11 +107,11 @@ class ConnectionLimits:
         for f in fields(cls):
             key = ENV_PREFIX + f.name.upper()
             if key in env:
-                kind = type(getattr(limits, f.name))
                 try:
-                    changes[f.name] = kind(env[key])
+                    value = float(env[key])
                 except ValueError:
                     raise SettingsError(f"{key}={env[key]!r} is not a number") from None
+                changes[f.name] = int(value) if f.type in ("int", int) else value
         return replace(limits, **changes)
 
 
