@@ -531,9 +531,6 @@ class GuardedH11Protocol(H11Protocol):
             self._body_bytes += len(data)
         super().data_received(data)
 
-    def eof_received(self) -> bool | None:
-        return None  # the transport closes (after our answer, if one is being written)
-
     def handle_events(self) -> None:
         super().handle_events()
         self._follow_request_state()

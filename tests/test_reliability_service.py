@@ -332,12 +332,12 @@ def test_a_declared_terabyte_is_refused_at_once(server: ServiceProcess, logs_dir
             + b"\x89MCAP0\r\n" * 4
             + b"1234567"
         )
-        raw, closed_after = _read_until_closed(s, 5.0)
-        answered = time.monotonic() - t0
-    print(f"\n1 TB declared: answered and closed in {closed_after} s")
+        raw, closed = _read_until_closed(s, 5.0)
+        took = time.monotonic() - t0  # from the first byte sent to the end of the connection
+    print(f"\n1 TB declared: answered and closed {took * 1000:.1f} ms after sending")
     assert _status(raw) == 413, raw[:200]
     assert b"limit" in raw
-    assert closed_after is not None and closed_after < 1.0, (closed_after, answered)
+    assert closed is not None and took < 1.0, took
     assert sorted(p.name for p in logs_dir.iterdir()) == before
 
 

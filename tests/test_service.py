@@ -2,7 +2,9 @@
 free loopback ports: every endpoint, every error path, a run over HTTP whose metrics equal the
 CLI's, queueing and cancelling, a failing run, the viewer switching logs, and a load test (20
 clients polling frames for 10 s while a run executes; p95 latency printed and written to
-``test-artifacts/service-load.json``)."""
+``test-artifacts/service-load.json``). When the server has stopped, its stderr must show no
+traceback, unclosed file or leaked semaphore. Timeouts, concurrent first reads and caches
+are tested in ``test_reliability_service.py``."""
 
 from __future__ import annotations
 
@@ -65,6 +67,9 @@ def server(logs_dir: Path) -> Iterator[ServiceProcess]:
         print("\n--- server output (tail) ---\n" + proc.output(30))
     # the graceful shutdown stopped the viewer process too
     assert not port_open(proc.viewer_port), "the viewer outlived the server"
+    # and nothing left a traceback (but the failing run's, reported on purpose), an unclosed
+    # file or a leaked semaphore on its stderr, warnings shown (ServiceProcess.dev_mode)
+    assert not proc.problems(), "server stderr:\n" + proc.output(80)
 
 
 @pytest.fixture(scope="module")

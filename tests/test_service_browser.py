@@ -38,8 +38,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]
     logs = tmp_path_factory.mktemp("service-browser") / "logs"
     logs.mkdir()
     run("sim:aliased?frames=30&spacing=0.5", build_config(), log=logs / "small.mcap")
-    with ServiceProcess(logs, max_runs=1, open_latest=False) as proc:
+    proc = ServiceProcess(logs, max_runs=1, open_latest=False)
+    with proc:
         yield proc
+    # stopped: nothing the page made the server do left a traceback or warning behind
+    assert not proc.problems(), "server stderr:\n" + proc.output(80)
 
 
 @pytest.fixture(scope="module")
