@@ -48,7 +48,7 @@ from .service_logs import (
     UploadTooLarge,
     validate_name,
 )
-from .service_runs import RunFinished, RunManager, RunNotFound
+from .service_runs import RunFinished, RunManager, RunNotFound, recover_stale_runs
 from .service_viewer import ViewerManager, ViewerStartError
 
 STATIC: Final = Path(__file__).resolve().parent / "static"
@@ -169,7 +169,15 @@ class LogInfo(_Out):
     strategy: str | None
     dataset: str | None
     frames: int | None = Field(description="complete frames")
-    complete: bool | None = Field(description="false: the run did not finish")
+    complete: bool | None = Field(
+        description="false: the file is cut short or damaged (the run did not finish, or the "
+        "file ends early); `status` says where and why"
+    )
+    status: dict[str, Any] | None = Field(
+        default=None,
+        description="complete, cut short or damaged: state, frames, last_frame, "
+        "expected_frames, reason, offset, size, headline (docs/formats.md)",
+    )
     metrics: dict[str, Any] | None = Field(description="DESIGN.md §5 metrics of the run")
     size: int = Field(description="bytes")
     created: str = Field(description="ISO 8601")
@@ -309,6 +317,11 @@ class RunStatus(_Out):
     progress: Progress
     metrics: dict[str, Any] | None
     error: str | None
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="about the input, e.g. a scenario cut short: where and why (the run uses "
+        "its frames up to the cut)",
+    )
     created: str
     started: str | None
     finished: str | None
@@ -327,6 +340,12 @@ class Service:
         self.viewer = ViewerManager(settings.viewer_host or settings.host, settings.viewer_port)
 
     def start(self) -> None:
+        recovered = recover_stale_runs(self.store)
+        if recovered:
+            print(
+                "bpda-slam serve: recovered the cut-short logs of runs an earlier server left: "
+                + ", ".join(recovered)
+            )
         self.store.remove_stale_parts()
         if self.settings.open_latest:
             threading.Thread(target=self._open_latest, name="bpda-open-latest", daemon=True).start()

@@ -384,6 +384,7 @@ class LogStore:
             "dataset": None,
             "frames": None,
             "complete": None,
+            "status": None,
             "metrics": None,
             "size": key[2],
             "created": _iso(key[3] / 1e9),
@@ -405,7 +406,14 @@ class LogStore:
                 "truncated": _strip_path(ds.extra.get("truncated"), p),
                 "description": ds.description,
             }
-            base.update(kind="scenario", frames=len(ds), complete=True, _detail=detail)
+            status = ds.extra["status"]
+            base.update(
+                kind="scenario",
+                frames=len(ds),
+                complete=status.is_complete,
+                status=status.as_dict(),
+                _detail=detail,
+            )
             return base
         except (OSError, ValueError) as exc:
             base["error"] = _strip_path(str(exc), p)
@@ -417,7 +425,8 @@ class LogStore:
             strategy=s["strategy"] or None,
             dataset=s["dataset"] or None,
             frames=s["frames"],
-            complete=s["complete"],
+            complete=s["status"]["state"] == "complete",
+            status=s["status"],
             metrics=jsonable(s["metrics"]),
             created=s["created"] or base["created"],
             _detail=jsonable(detail),

@@ -92,6 +92,7 @@ class RunJob:
     process: Any = None
     cancel_event: Any = None
     part: Path | None = None
+    warnings: list[str] = field(default_factory=list)
 
     def status(self) -> dict[str, Any]:
         """The run as the API shows it (``GET /api/runs/{id}``)."""
@@ -112,6 +113,7 @@ class RunJob:
             },
             "metrics": self.metrics,
             "error": self.error,
+            "warnings": list(self.warnings),
             "created": _iso(self.created),
             "started": _iso(self.started),
             "finished": _iso(self.finished),
@@ -137,15 +139,26 @@ def log_stem(dataset: str, strategy: str, run_id: str) -> str:
 
 
 def worker_main(spec: RunSpec, conn: Any, cancel: Any) -> None:
-    """One run, in its own process: messages ``("started", total)``, ``("progress", done,
-    total)`` and one of ``("done", metrics)``, ``("cancelled",)``, ``("failed", error)``."""
+    """One run, in its own process: messages ``("warning", text)`` (an input cut short or
+    damaged), ``("started", total)``, ``("progress", done, total)`` and one of ``("done",
+    metrics)``, ``("cancelled",)``, ``("failed", error)``. The run stops, leaving a cut-short
+    log, when it is cancelled or when the server that started it is gone (killed): the next
+    server recovers that log (:func:`recover_stale_runs`)."""
+    server = os.getppid()
     try:
+        import warnings
+
         from bpda_slam.app.run import build_config, run
         from bpda_slam.app.sinks import CallbackSink
         from bpda_slam.core.pipeline import PipelineCancelled
         from bpda_slam.datasets.registry import open_dataset
+        from bpda_slam.datasets.status import TruncatedWarning
 
+        warnings.simplefilter("ignore", TruncatedWarning)  # reported as ("warning", ...)
         ds = open_dataset(spec.source)
+        status = ds.extra.get("status")
+        if status is not None and not status.is_complete:
+            conn.send(("warning", f"{Path(spec.source).name}: {status.headline()}"))
         config = build_config(strategy=spec.strategy, overrides=spec.overrides, dataset=ds)
         conn.send(("started", len(ds)))
         last = [0.0]
@@ -162,7 +175,7 @@ def worker_main(spec: RunSpec, conn: Any, cancel: Any) -> None:
                 config,
                 [CallbackSink(progress)],
                 log=spec.log_path,
-                should_stop=cancel.is_set,
+                should_stop=lambda: cancel.is_set() or os.getppid() != server,
             )
         except PipelineCancelled:
             conn.send(("cancelled",))
@@ -174,6 +187,31 @@ def worker_main(spec: RunSpec, conn: Any, cancel: Any) -> None:
     finally:
         with contextlib.suppress(Exception):
             conn.close()
+
+
+def recover_stale_runs(store: LogStore) -> list[str]:
+    """Publish the run logs an earlier server left half-written (it was killed while runs
+    were going): each ``.run-*.part`` that reads as a run log with at least one frame gets
+    the name a finished run would have had (:func:`log_stem`, the part's token as its id) and
+    is listed as cut short; what cannot be read is left for
+    :meth:`LogStore.remove_stale_parts`. Returns the names given."""
+    from bpda_slam.datasets.runlog import RunLogError, open_log
+
+    names = []
+    for part in sorted(store.root.glob(".run-*.part")):
+        token = part.name[len(".run-") : -len(".part")]
+        try:
+            with open_log(part) as log:
+                frames, dataset, strategy = log.num_frames, log.dataset_name, log.strategy
+        except (RunLogError, OSError, ValueError):
+            continue
+        if not frames:
+            continue
+        name = f"{log_stem(dataset or 'run', strategy or 'run', token)}.mcap"
+        with contextlib.suppress(LogStoreError, OSError):
+            store.publish(part, name)
+            names.append(name)
+    return names
 
 
 # ----------------------------------------------------------------------------- the runner
@@ -353,7 +391,10 @@ class RunManager:
                 msg = conn.recv()
             except (EOFError, OSError):
                 break
-            if msg[0] == "started":
+            if msg[0] == "warning":
+                with self._lock:
+                    job.warnings.append(str(msg[1]))
+            elif msg[0] == "started":
                 with self._lock:
                     job.total_frames = int(msg[1])
             elif msg[0] == "progress":

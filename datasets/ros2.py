@@ -77,6 +77,7 @@ import itertools
 import math
 import os
 import re
+import struct
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -151,6 +152,7 @@ _DECODE_ERRORS: Final = (
     IndexError,
     KeyError,
     MemoryError,
+    struct.error,  # a record header cut short
     zstandard.ZstdError,
 )
 

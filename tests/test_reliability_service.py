@@ -508,3 +508,79 @@ def test_stderr_problems_sees_what_it_must() -> None:
         "UserWarning: resource_tracker: There appear to be 5 leaked semaphore objects",
     ):
         assert stderr_problems(run_failure + bad) != [], bad
+
+
+# ----------------------------------------------------------------------------- killed servers
+
+KILL_SPEC = "sim:office?frames=400"
+
+
+def test_a_killed_server_leaves_cut_short_logs_the_next_one_lists(
+    sources: dict[str, Any], tmp_path: Path
+) -> None:
+    """SIGKILL of the server while a run writes its log, at random points: the run stops
+    (its server is gone), its log reads as cut short with every frame as the estimator
+    computed it, and the next server lists it under a run's name; a run on a scenario cut
+    short says so in its status, once."""
+    import random
+
+    from bpda_slam.app.run import build_config, run
+    from bpda_slam.datasets.runlog import open_log
+
+    reference = tmp_path / "reference.mcap"
+    run(KILL_SPEC, build_config(), log=reference)
+    ref = open_log(reference)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    rng = random.Random(7)
+    for _ in range(3):
+        kill_after = rng.randrange(5, 300)
+        with ServiceProcess(logs, open_latest=False, dev_mode=False) as server:
+            with httpx.Client(base_url=server.url, timeout=10.0) as c:
+                rid = c.post("/api/runs", json={"dataset": KILL_SPEC}).json()["id"]
+                end = time.monotonic() + 120
+                while c.get(f"/api/runs/{rid}").json()["progress"]["done"] < kill_after:
+                    assert time.monotonic() < end, "the run did not progress"
+                    time.sleep(0.05)
+            assert server.proc is not None
+            os.kill(server.proc.pid, 9)  # the server only: its run worker must notice
+            server.proc.wait(10)
+            parts = list(logs.glob(".run-*.part"))
+            assert len(parts) == 1, parts
+            deadline = time.monotonic() + 60
+            while True:  # the orphaned worker stops at its next frame and closes its log
+                with contextlib.suppress(Exception), open_log(parts[0]) as part:
+                    if part.status.reason and "interrupted" in part.status.reason:
+                        break
+                assert time.monotonic() < deadline, "the orphaned run did not stop"
+                time.sleep(0.2)
+            with open_log(parts[0]) as part:
+                n = part.num_frames
+                assert kill_after <= n < ref.num_frames
+                for t in sorted({0, n // 2, n - 1}):
+                    a, b = part.state_at(t), ref.state_at(t)
+                    assert abs(a.T_world_body - b.T_world_body).max() < 1e-2
+                    assert sorted(a.landmarks) == sorted(b.landmarks)
+        with ServiceProcess(logs, open_latest=False, dev_mode=False) as server:
+            listing = httpx.get(f"{server.url}/api/logs", timeout=10.0).json()
+        recovered = [e for e in listing if e["kind"] == "runlog" and e["frames"] == n]
+        assert len(recovered) == 1, listing
+        entry = recovered[0]
+        assert entry["complete"] is False and entry["status"]["state"] == "cut short"
+        assert "interrupted" in entry["status"]["headline"]
+        assert not list(logs.glob(".run-*.part"))
+    ref.close()
+
+    # a scenario cut short: listed as such, and a run on it warns once in its status
+    raw = Path(sources["scenario"]).read_bytes()
+    (logs / "half.mcap").write_bytes(raw[: len(raw) // 2])
+    with ServiceProcess(logs, open_latest=False) as server:
+        with httpx.Client(base_url=server.url, timeout=30.0) as c:
+            entry = c.get("/api/logs/half.mcap").json()
+            assert entry["kind"] == "scenario" and entry["complete"] is False
+            assert entry["status"]["state"] == "cut short"
+            rid = c.post("/api/runs", json={"dataset": "half.mcap"}).json()["id"]
+            status = server.wait_run(c, rid)
+        assert status["state"] == "done", status
+        assert len(status["warnings"]) == 1 and "cut short at frame" in status["warnings"][0]
+    assert not server.problems(), server.output(60)
