@@ -507,6 +507,59 @@ class Backend:
         self._estimate = est
         self._relinearize_all()
 
+    @_adopts_final
+    def rescale_noise(self, odometry_factor: np.ndarray, detection_scale: float) -> None:
+        """Re-weight every factor already in the graph for a new noise model (DESIGN.md
+        §2.9, :mod:`.noise_calibration`): each odometry ``BetweenFactorPose3`` gets the
+        covariance ``D Q D`` (``D = diag(odometry_factor)``, tangent order rx..tz) and each
+        semantic factor the detection covariance ``detection_scale * R`` (its null component
+        follows, being ``R`` times ``null_sigma_scale**2``).
+
+        How: pending changes are submitted, the registry's factors are replaced in place and
+        iSAM2 is rebuilt from the registry at the current estimate (as :meth:`reinitialize`
+        does), not updated through factor removal. A new noise model changes every factor of
+        the graph, so removing and re-adding them all through iSAM2 would re-eliminate the
+        whole Bayes tree anyway, with the bookkeeping of a removal per factor; one batch
+        elimination at the current estimate is the same result for less, and the estimator
+        switches models only a few times per run. Later factors are built by the caller with
+        the new model."""
+        if self._pending or self._pending_remove or self._pose_pending:
+            self._submit(refresh=False)
+        d = np.asarray(odometry_factor, dtype=float).reshape(6)
+        k = float(detection_scale)
+        rescale_odometry = not np.all(d == 1.0)
+        for entry in self._entries.values():
+            if entry.kind == "odometry" and rescale_odometry:
+                old = entry.factor
+                cov = old.noiseModel().covariance() * d[:, None] * d[None, :]
+                entry.factor = gtsam.BetweenFactorPose3(
+                    *entry.keys, old.measured(), gtsam.noiseModel.Gaussian.Covariance(cov)
+                )
+            elif entry.semantic is not None and k != 1.0:
+                spec = entry.semantic
+                entry.semantic = self._build(
+                    spec.frame,
+                    spec.detection_index,
+                    spec.z,
+                    spec.R * k,
+                    spec.candidates,
+                    spec.null_weight,
+                    spec.decouple_pose,
+                )
+                if not self.linearize_in_python:
+                    entry.factor = entry.semantic.state.to_gtsam()
+        if self._frames:
+            self._relinearize_all()
+
+    def odometry_covariance(self, frame: int) -> np.ndarray:
+        """The covariance (6, 6) of the odometry factor that ends at ``frame`` (inspection)."""
+        key = X(int(frame))
+        for h in self._refs.get(key, ()):
+            entry = self._entries[h]
+            if entry.kind == "odometry" and entry.keys[1] == key:
+                return np.asarray(entry.factor.noiseModel().covariance())
+        raise BackendError(f"frame {frame}: no odometry factor ends there")
+
     # ------------------------------------------------------------------ solving
     @_adopts_final
     def update(self) -> float:

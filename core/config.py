@@ -221,6 +221,79 @@ class BackendConfig(_Section):
     )
 
 
+class CalibrationMode(enum.Enum):
+    """Whether the estimator calibrates its noise models from the data (DESIGN.md §2.9)."""
+
+    AUTO = "auto"
+    OFF = "off"
+
+
+class CalibrationConfig(_Section):
+    """Noise models from the data's own re-observations (DESIGN.md §2.9,
+    :mod:`.noise_calibration`). ``auto``: the estimator starts from the stated covariances and
+    switches to the calibrated model as soon as the data allow a fit, refitting as evidence
+    grows; ``off``: the stated covariances throughout. Either way every run reports the
+    consistency (NIS) of the stated and the calibrated model."""
+
+    mode: CalibrationMode = Field(
+        CalibrationMode.AUTO, description="auto: calibrate online; off: the stated covariances"
+    )
+    min_pairs: int = Field(
+        200,
+        ge=10,
+        description="unambiguous re-observation links needed before the first fit (below it "
+        "the stated model is kept and the run says so)",
+    )
+    refit_growth: float = Field(
+        4.0,
+        gt=1,
+        description="refit once the number of links has grown by this factor since the last "
+        "fit (fits at min_pairs, x4, x16, ...: a handful per run)",
+    )
+    switch_tolerance: float = Field(
+        0.25,
+        ge=0,
+        description="a refit replaces the model in use (and re-weights the back-end) only when "
+        "some scale changes by more than this fraction",
+    )
+    max_log_se: float = Field(
+        0.25,
+        gt=0,
+        description="a scale whose log has a larger standard error is not identified by the "
+        "data and keeps its stated value",
+    )
+    min_odometry_share: float = Field(
+        0.1,
+        ge=0,
+        lt=1,
+        description="the odometry scale is fitted only when the odometry explains at least "
+        "this share of the long re-observation pairs' spread (else the detections' noise "
+        "hides it and the stated odometry covariance is kept)",
+    )
+    max_frames: int = Field(30, ge=1, description="frames back in which a re-observation is sought")
+    max_travel: float = Field(20.0, gt=0, description="m of odometry path back, likewise")
+    radius: float | None = Field(
+        None,
+        gt=0,
+        description="pairing radius (m); None: radius_factor times the median distance of a "
+        "detection to its nearest neighbour in the previous frame with detections",
+    )
+    radius_factor: float = Field(3.0, gt=0)
+    warmup_frames: int = Field(
+        20, ge=1, description="frames with detections that measure the pairing radius"
+    )
+    max_links: int = Field(
+        2000, ge=100, description="links (evenly spaced) entering one fit; track pairs all do"
+    )
+    first_pass: bool = Field(
+        False,
+        description="a source that can be read twice (a file, a simulated world) is "
+        "calibrated over all its frames before the run (run_pipeline), so that the first "
+        "frames already use the calibrated model; no online refits then. Live sources "
+        "ignore it",
+    )
+
+
 class MetricsConfig(_Section):
     """Evaluation (DESIGN.md §5)."""
 
@@ -238,6 +311,7 @@ class Config(_Section):
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
     metrics: MetricsConfig = Field(default_factory=MetricsConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     dataset_settings: dict[str, Any] = Field(
         default_factory=dict,
         description="provenance: the settings (dotted keys) that the data set stated as facts "

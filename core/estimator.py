@@ -13,15 +13,23 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
 from .backend import Backend
-from .config import Config, Strategy
+from .config import CalibrationMode, Config, Strategy
 from .crp import log_new_likelihood
 from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
 from .landmarks import CONFIRMED, DISCARDED, LandmarkMap
+from .noise_calibration import (
+    STATED,
+    NoiseCalibration,
+    NoiseScales,
+    ReobservationCollector,
+    fit_scales,
+    push_frame,
+)
 from .relative_uncertainty import OdometryCovarianceTrack, gate_inflation
 from .revisit import Correction, find_correction
 from .strategies import DetectionInput, FrameContext, Hypotheses, make_strategy
@@ -30,8 +38,10 @@ from .types import (
     BackendMode,
     Candidate,
     Decision,
+    Detection,
     Frame,
     LandmarkState,
+    Odometry,
     RunSummary,
     SensorModel,
     StepResult,
@@ -119,6 +129,17 @@ class Estimator:
             OdometryCovarianceTrack() if fe.relative_pose_uncertainty else None
         )  # frontend.relative_pose_uncertainty
         self._T_gate: np.ndarray | None = None  # the predicted pose of the frame being gated
+        # noise calibration (DESIGN.md §2.9; :meth:`_calibrate_online`)
+        cal = config.calibration
+        self._collector = self._new_collector()
+        self._scales: NoiseScales = STATED  # the model in use, relative to the stated one
+        self._online_calibration = cal.mode is CalibrationMode.AUTO
+        self._next_fit = cal.min_pairs  # links that trigger the next fit
+        self._last_fit: NoiseCalibration | None = None
+        self._fits: list[dict[str, object]] = []
+        self._switch_frame: int | None = None
+        self._first_pass: NoiseCalibration | None = None
+        self._assoc_nis = {"stated": [0.0, 0], "calibrated": [0.0, 0]}  # sum of D2, count
 
     # ------------------------------------------------------------------ gate
     def _gate(self, det: DetectionInput, exclude: set[int], only: int | None = None) -> GateResult:
@@ -200,6 +221,7 @@ class Estimator:
             )
         t0 = time.perf_counter()
         first = self._T_prev is None
+        frame = self._calibrate_online(frame)
         lc_changed, lc_removed = (set(), []) if first else self._revisit()
         T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
         self.backend.add_pose(frame.index, T_pred, None if first else frame.odometry)
@@ -273,6 +295,161 @@ class Estimator:
             backend_recoveries=self.backend.recoveries,
             rejected=tuple(rejected),
         )
+
+    # ------------------------------------------------------------------ noise calibration
+    def _new_collector(self) -> ReobservationCollector:
+        cal = self.config.calibration
+        return ReobservationCollector(
+            max_frames=cal.max_frames,
+            max_travel=cal.max_travel,
+            radius=cal.radius,
+            radius_factor=cal.radius_factor,
+            warmup_frames=cal.warmup_frames,
+            semantic_gate=self.config.frontend.semantic_gate,
+        )
+
+    def _fit(self, collector: ReobservationCollector, frame: int | None) -> NoiseCalibration:
+        cal = self.config.calibration
+        return fit_scales(
+            collector.terms(),
+            min_pairs=cal.min_pairs,
+            max_log_se=cal.max_log_se,
+            min_odometry_share=cal.min_odometry_share,
+            max_links=cal.max_links,
+            frame=frame,
+        )
+
+    def _calibrate_online(self, frame: Frame) -> Frame:
+        """DESIGN.md §2.9, online: every frame's stated data go to the re-observation
+        collector; once it holds ``calibration.min_pairs`` links (and again whenever they have
+        grown by ``refit_growth``) the scales are fitted, and a fit that changes the model in
+        use by more than ``switch_tolerance`` switches to it (:meth:`_switch`). Returns the
+        frame with the model in use applied to its covariances: the gates, the closed-form
+        updates and the new factors of this and later frames use it."""
+        push_frame(self._collector, frame)
+        cal = self.config.calibration
+        if self._online_calibration and self._collector.num_links >= self._next_fit:
+            res = self._fit(self._collector, frame.index)
+            self._next_fit = max(
+                self._next_fit + 1, math.ceil(cal.refit_growth * self._collector.num_links)
+            )
+            switched = bool(
+                res.calibrated and res.scales.differs(self._scales, cal.switch_tolerance)
+            )
+            if switched:
+                self._switch(res.scales, frame.index)
+            self._last_fit = res
+            self._fits.append({"frame": frame.index, "switched": switched, **res.as_dict()})
+        return self._scaled(frame)
+
+    def _scaled(self, frame: Frame) -> Frame:
+        """``frame`` with the covariances of the model in use (the stated ones scaled by
+        :attr:`_scales`); the initial pose's covariance is not an odometry step and stays."""
+        sc = self._scales
+        if sc is STATED or sc.is_identity:
+            return frame
+        odo = frame.odometry
+        if self._T_prev is not None:
+            odo = object.__new__(Odometry)
+            odo.__dict__.update(
+                T_prev_curr=frame.odometry.T_prev_curr,
+                covariance=sc.odometry_covariance(frame.odometry.covariance),
+            )
+        k = sc.detection
+        dets = []
+        for d in frame.detections:
+            nd = object.__new__(Detection)
+            nd.__dict__.update(d.__dict__)
+            nd.__dict__["covariance"] = d.covariance * k
+            dets.append(nd)
+        return dataclasses.replace(frame, odometry=odo, detections=tuple(dets))
+
+    def _switch(self, scales: NoiseScales, frame: int | None) -> None:
+        """Switch the model in use to ``scales`` (DESIGN.md §2.9): the back-end's factors are
+        re-weighted (:meth:`Backend.rescale_noise`: the odometry factors get the new
+        covariance, the semantic factors the new detection scale, iSAM2 rebuilt at the current
+        estimate), the landmarks' closed-form information is scaled by the change of
+        ``kappa`` (their covariances follow; exact but for ``pose_inflation``), and the
+        accumulated odometry variance of the revisit test follows the new odometry scales."""
+        ratio = scales.relative_to(self._scales)
+        if self.frames:
+            self.backend.rescale_noise(ratio.odometry_factor(), ratio.detection)
+            m = self.map
+            ids = m.active_ids()
+            k = ratio.detection
+            if len(ids) and k != 1.0:
+                m.Lambda[ids] /= k
+                m.eta[ids] /= k
+                m.cov[ids] *= k
+                m.refresh_max_eig()
+            rt, rr = ratio.translation, ratio.rotation
+            self._drift_at = {f: (t * rt, r * rr) for f, (t, r) in self._drift_at.items()}
+            self._drift_now = (self._drift_now[0] * rt, self._drift_now[1] * rr)
+            self._T_prev = self.backend.pose(self.frames[-1])
+            self._P_prev = None
+            self._revisit_due = True  # this frame's update reports the moved poses
+        self._scales = scales
+        if self._switch_frame is None:
+            self._switch_frame = frame
+
+    def calibrate(self, frames: Iterable[Frame]) -> NoiseCalibration:
+        """First-pass calibration (``calibration.first_pass``; DESIGN.md §2.9): fit the scales
+        over every frame of a source that can be read twice, before the first :meth:`step`,
+        and use them from the first frame on (no online refits then). Returns the fit; when
+        the data do not allow one the stated model stays and the result says so."""
+        if self.frames:
+            raise EstimatorError("calibrate() must come before the first frame")
+        if self._t_start is None:
+            self._t_start = time.perf_counter()
+        collector = self._new_collector()
+        last = None
+        for f in frames:
+            push_frame(collector, f)
+            last = f.index
+        res = self._fit(collector, last)
+        if res.calibrated:
+            self._switch(res.scales, None)
+        self._online_calibration = False
+        self._first_pass = res
+        self._fits.append({"frame": None, "switched": res.calibrated, **res.as_dict()})
+        return res
+
+    def calibration_report(self) -> dict[str, object]:
+        """The run's noise calibration and consistency (DESIGN.md §2.9): the model in use,
+        the fits made, and a fit over all the run's re-observations with the NIS of the stated
+        and the calibrated model (computed for ``mode: off`` too)."""
+        final = self._fit(self._collector, self.frames[-1] if self.frames else None)
+        nis_assoc = {k: (v[0] / v[1] if v[1] else None) for k, v in self._assoc_nis.items()}
+        mode = self.config.calibration.mode
+        sc = self._scales
+        if mode is CalibrationMode.OFF:
+            use = "calibration off: the stated covariances were used"
+        elif sc is STATED:
+            use = "the stated covariances were used throughout"
+        else:
+            when = (
+                "from the start"
+                if self._switch_frame is None
+                else f"from frame {self._switch_frame}"
+            )
+            use = (
+                f"calibrated model in use {when} (odometry rotation x{sc.rotation:.3g}, "
+                f"translation x{sc.translation:.3g}, detections x{sc.detection:.3g})"
+            )
+        return {
+            "mode": mode.value,
+            "first_pass": self._first_pass is not None,
+            "in_use": {
+                "rotation_scale": sc.rotation,
+                "translation_scale": sc.translation,
+                "detection_scale": sc.detection,
+            },
+            "switch_frame": self._switch_frame,
+            "fits": list(self._fits),
+            "final": final.as_dict(),
+            "nis_associations": nis_assoc,
+            "summary": f"{use}; data: {' '.join(final.sentences())}",
+        }
 
     def frame_context(self, frame: int) -> FrameContext:
         """What a strategy sees of the map for ``frame`` (after :meth:`_gate_frame`)."""
@@ -452,6 +629,9 @@ class Estimator:
             decision = Decision.NEW
         else:
             j = cand[k_dom]
+            acc = self._assoc_nis["stated" if self._scales is STATED else "calibrated"]
+            acc[0] += float(h.d2[k_dom])
+            acc[1] += 1
             if not self._revisit_due and self._drifted_since(j, det):
                 self._revisit_due = True
             w_min = cfg.frontend.min_component_weight
@@ -818,6 +998,7 @@ class Estimator:
             (f, i, j if (j is not None and status[j] == CONFIRMED) else None)
             for (f, i), j in self.assignment.items()
         )
+        calibration = self.calibration_report()
         runtime = time.perf_counter() - (self._t_start or time.perf_counter())
         return RunSummary(
             frames=np.asarray(frames),
@@ -836,5 +1017,6 @@ class Estimator:
                 "counts": {**self.counts, "qr_fallbacks": self.backend.qr_fallbacks},
                 "strategy": self.strategy.name,
                 "loop_closures": list(self.loop_closures),
+                "calibration": calibration,
             },
         )

@@ -38,6 +38,7 @@ from scipy.sparse.csgraph import (
 )
 from scipy.spatial import cKDTree
 
+from .noise_calibration import calibration_metrics
 from .types import Dataset, RunSummary
 
 DetectionKey = tuple[int, int]
@@ -752,5 +753,6 @@ def evaluate_run(dataset: Dataset, summary: RunSummary, match_radius: float) -> 
         trajectory_label="converged",
     )
     metrics["backend_recoveries"] = summary.backend_recoveries
+    metrics.update(calibration_metrics(summary.extra.get("calibration")))
     metrics.update({f"{k}_decisions": v for k, v in summary.extra.get("counts", {}).items()})
     return metrics

@@ -6,12 +6,26 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
 
+from .config import CalibrationMode
 from .estimator import Estimator
 from .types import Dataset, Frame, RunSummary, Sink, StepResult
 
 
 class PipelineCancelled(RuntimeError):
     """The run was stopped through ``should_stop`` before its last frame."""
+
+
+def _first_pass(dataset: Dataset, estimator: Estimator, frames: Iterable[Frame] | None) -> None:
+    """``calibration.first_pass`` (DESIGN.md §2.9; :meth:`Estimator.calibrate`): a data set
+    that can be read twice (it has a length, so it is not a live stream) is calibrated over all
+    its frames before the run; otherwise (a live source, explicit ``frames``) the estimator
+    calibrates online as usual."""
+    cal = estimator.config.calibration
+    if not cal.first_pass or cal.mode is not CalibrationMode.AUTO or frames is not None:
+        return
+    if not hasattr(dataset, "__len__"):
+        return
+    estimator.calibrate(iter(dataset))
 
 
 def run_pipeline(
@@ -30,6 +44,7 @@ def run_pipeline(
     wrote stays readable, and the exception propagates.
     """
     config = estimator.config.resolved()
+    _first_pass(dataset, estimator, frames)
     for sink in sinks:
         sink.on_start(dataset, config)
     finished = False
