@@ -38,6 +38,16 @@ METRIC_ROWS = [
     ("backend_recoveries", "back-end recoveries"),
     ("runtime_s", "runtime (s)"),
     ("frames_per_s", "frames/s"),
+    ("calibration_mode", "noise calibration"),
+    ("calibration_switch_frame", "calibrated model from frame"),
+    ("calibration_rotation_scale", "odometry rotation scale in use"),
+    ("calibration_translation_scale", "odometry translation scale in use"),
+    ("calibration_detection_scale", "detection scale in use"),
+    ("nis_dim", "NIS expected (innovation dimension)"),
+    ("nis_odometry_stated", "odometry NIS, stated model"),
+    ("nis_odometry_calibrated", "odometry NIS, calibrated model"),
+    ("nis_detection_stated", "detection NIS, stated model"),
+    ("nis_detection_calibrated", "detection NIS, calibrated model"),
     ("frontend_ms_p95", "front-end ms p95"),
     ("backend_ms_p95", "back-end ms p95"),
 ]
@@ -67,7 +77,10 @@ def print_metrics(metrics: dict, title: str) -> None:
             table.add_row(
                 label, "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
             )
-    Console(stderr=False).print(table)
+    console = Console(stderr=False)
+    console.print(table)
+    if metrics.get("calibration_summary"):
+        console.print(f"noise calibration: {metrics['calibration_summary']}")
 
 
 @app.command("datasets")

@@ -259,11 +259,18 @@ class CalibrationConfig(_Section):
     max_log_se: float = Field(
         0.25,
         gt=0,
-        description="a scale whose log has a larger standard error is not identified by the "
-        "data and keeps its stated value",
+        description="the detection scale is fitted, and the odometry gets one factor per block "
+        "(else one common factor), when the log standard error is at most this",
+    )
+    prior_log_sd: float = Field(
+        5.0,
+        gt=0,
+        description="standard deviation of the prior on each log-scale, centred on the stated "
+        "model: a scale the re-observations barely measure stays near its stated value, one "
+        "they measure well follows the data",
     )
     min_odometry_share: float = Field(
-        0.1,
+        0.02,
         ge=0,
         lt=1,
         description="the odometry scale is fitted only when the odometry explains at least "
@@ -284,6 +291,16 @@ class CalibrationConfig(_Section):
     )
     max_links: int = Field(
         2000, ge=100, description="links (evenly spaced) entering one fit; track pairs all do"
+    )
+    landmark_pairs: bool = Field(
+        True,
+        description="also pair each landmark's first detection with later ones through the "
+        "estimator's own associations (long horizons, over which the odometry noise shows; "
+        "the innovations stay dead reckoning's)",
+    )
+    pairs_per_landmark: int = Field(8, ge=1, description="long pairs per landmark at most")
+    max_pair_travel: float = Field(
+        60.0, gt=0, description="m of odometry path a landmark pair may span at most"
     )
     first_pass: bool = Field(
         False,

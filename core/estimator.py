@@ -139,6 +139,7 @@ class Estimator:
         self._fits: list[dict[str, object]] = []
         self._switch_frame: int | None = None
         self._first_pass: NoiseCalibration | None = None
+        self._final_fit: NoiseCalibration | None = None
         self._assoc_nis = {"stated": [0.0, 0], "calibrated": [0.0, 0]}  # sum of D2, count
 
     # ------------------------------------------------------------------ gate
@@ -309,11 +310,24 @@ class Estimator:
         )
 
     def _fit(self, collector: ReobservationCollector, frame: int | None) -> NoiseCalibration:
+        """Fit the scales to ``collector``'s links and track pairs and, with
+        ``calibration.landmark_pairs``, to long pairs through the confirmed landmarks'
+        associations (:meth:`ReobservationCollector.landmark_pairs`)."""
         cal = self.config.calibration
+        extra = None
+        if cal.landmark_pairs and collector is self._collector:
+            status = self.map.status
+            groups = [
+                keys
+                for j, keys in self._by_landmark.items()
+                if j < self.map.size and status[j] == CONFIRMED and len(keys) >= 2
+            ]
+            extra = collector.landmark_pairs(groups, cal.pairs_per_landmark, cal.max_pair_travel)
         return fit_scales(
-            collector.terms(),
+            collector.terms(extra),
             min_pairs=cal.min_pairs,
             max_log_se=cal.max_log_se,
+            prior_log_sd=cal.prior_log_sd,
             min_odometry_share=cal.min_odometry_share,
             max_links=cal.max_links,
             frame=frame,
@@ -418,7 +432,9 @@ class Estimator:
         """The run's noise calibration and consistency (DESIGN.md §2.9): the model in use,
         the fits made, and a fit over all the run's re-observations with the NIS of the stated
         and the calibrated model (computed for ``mode: off`` too)."""
-        final = self._fit(self._collector, self.frames[-1] if self.frames else None)
+        final = self._final_fit or self._fit(
+            self._collector, self.frames[-1] if self.frames else None
+        )
         nis_assoc = {k: (v[0] / v[1] if v[1] else None) for k, v in self._assoc_nis.items()}
         mode = self.config.calibration.mode
         sc = self._scales
@@ -973,7 +989,23 @@ class Estimator:
 
     # ------------------------------------------------------------------ finish
     def finish(self) -> RunSummary:
-        """Iterate the back-end to convergence and return the final result (DESIGN.md §3, §6)."""
+        """Iterate the back-end to convergence and return the final result (DESIGN.md §3, §6).
+
+        With online calibration, the scales are fitted once more over all the run's
+        re-observations first, and a model that differs from the one in use is switched to
+        (DESIGN.md §2.9): the converged estimate is the optimum under the best-informed model.
+        """
+        self._final_fit = None
+        if self._online_calibration and self.frames:
+            res = self._fit(self._collector, self.frames[-1])
+            cal = self.config.calibration
+            switched = bool(
+                res.calibrated and res.scales.differs(self._scales, cal.switch_tolerance)
+            )
+            if switched:
+                self._switch(res.scales, self.frames[-1])
+            self._last_fit = self._final_fit = res
+            self._fits.append({"frame": self.frames[-1], "switched": switched, **res.as_dict()})
         self.backend.finalize()
         frames, T_all = self.backend.trajectory()
         conf = self.map.confirmed_ids()

@@ -23,10 +23,12 @@ What it does (detections and odometry only: no landmark ids, no reference trajec
    ``a``, a single candidate in ``a``'s frame) and ``b`` is ``a``'s first such re-observation.
    Links chain into *tracks*; each track of two or more links also gives the pair (first, last)
    of its detections, a long horizon over which the odometry noise shows (short links are
-   dominated by the detections' noise). ``radius`` is measured from the data when not given:
-   ``radius_factor`` times the median distance from a detection to its nearest neighbour in
-   the previous frame with detections, over the first ``warmup_frames`` such frames (true
-   re-observations dominate that distance, whatever the stated covariances say).
+   dominated by the detections' noise). An estimator adds longer pairs through its own
+   associations (:meth:`ReobservationCollector.landmark_pairs`). ``radius`` is measured from
+   the data when not given: ``radius_factor`` times the median distance from a detection to
+   its nearest neighbour in the previous frame with detections, over the first
+   ``warmup_frames`` such frames (true re-observations dominate that distance, whatever the
+   stated covariances say).
 2. **Model** (:func:`pair_terms`). Step ``i`` has a right perturbation ``xi_i`` with
    covariance ``D Q_i D``, ``Q_i`` the stated 6x6 covariance (GTSAM tangent order rx, ry, rz,
    tx, ty, tz) and ``D = diag(sqrt(s_rot) I3, sqrt(s_trans) I3)``; the detections have
@@ -38,13 +40,17 @@ What it does (detections and odometry only: no landmark ids, no reference trajec
    ``A_det = R_b + R_ab R_a R_ab^T``. An innovation axis on which every pair has exactly zero
    residual (a planar data set embedded in SE(3): z and roll/pitch never move, whatever the
    placeholder variances say) carries no evidence and is left out of the fit.
-3. **Fit** (:func:`fit_scales`). Maximum likelihood of the links and track pairs under
-   ``(1 - eps) N(0, S) + eps U(ball)`` (``U`` uniform over the pairing ball: wrong pairs), over
-   ``log s_rot, log s_trans, log kappa`` and ``logit eps``, by L-BFGS-B with the analytic
-   gradient, from the stated model (all scales 1). A scale whose standard error (from the
-   numerical Hessian) exceeds ``max_log_se`` is not identified by these data and is kept at
-   the stated value (the others are fitted again with it fixed). With fewer than
-   ``min_pairs`` links the stated model is kept; the result says so in plain words.
+3. **Fit** (:func:`fit_scales`). The composite likelihood of the links and long pairs under
+   ``(1 - eps) N(0, S) + eps U(ball)`` (``U`` uniform over the pairing ball: wrong pairs) is
+   maximised over ``log s_rot, log s_trans, log kappa`` and ``logit eps`` by L-BFGS-B with the
+   analytic gradient. Long pairs over the same odometry steps share that noise, so the
+   standard errors come from the likelihood with those pairs down-weighted
+   (:func:`_overlap_weights`); each log-scale has a normal prior centred on the stated model,
+   and the scale used is its posterior mean given the estimate and that error: a scale the
+   data barely measure stays near the stated value. When the blocks are not separately
+   identified one common odometry factor is fitted; when the odometry is a negligible part of
+   the spread its stated covariance is kept. With fewer than ``min_pairs`` links the stated
+   model is kept; the result says so in plain words.
 4. **Consistency** (:class:`NoiseCalibration.nis`). The mean normalised innovation squared
    (NIS) of the pairs the fit explains, expected to be the innovation dimension for a
    consistent model: the odometry's over the track pairs (long horizons; detection term at the
@@ -123,13 +129,15 @@ STATED = NoiseScales()
 class PairTerms:
     """Innovations of the re-observation pairs and their covariance terms (module docstring,
     step 2): ``r`` (P, 3) in frame ``k'``; ``A`` (P, 4, 3, 3) the terms ``A_rr``, ``A_tt``,
-    ``A_rt``, ``A_det``; ``long`` (P,) true for track pairs (first, last), false for links;
-    ``radius`` the pairing radius (m)."""
+    ``A_rt``, ``A_det``; ``long`` (P,) true for long pairs (tracks, landmarks), false for
+    links; ``radius`` the pairing radius (m); ``span`` (P, 2) the pair's frames ``(k, k')``
+    (the collector's frame numbers, 0, 1, ...)."""
 
     r: np.ndarray
     A: np.ndarray
     long: np.ndarray
     radius: float
+    span: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
 
     def __len__(self) -> int:
         return len(self.r)
@@ -172,7 +180,7 @@ class NoiseCalibration:
             ("detection", s.detection, "detection"),
         ):
             if name in self.fixed:
-                out.append(f"the stated {what} covariance is kept (not identified by the data)")
+                out.append(f"the stated {what} covariance is kept")
             else:
                 out.append(f"the stated {what} covariance is {_times(value)}")
         return ["; ".join(out) + f" ({self.message})"]
@@ -251,6 +259,7 @@ class ReobservationCollector:
         self._M = 0
         self._links: list[tuple[int, int]] = []
         self._linked_upto = 0  # frames whose links have been looked for
+        self._key: dict[tuple[int, int], int] = {}  # (frame, detection index) -> row
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -285,9 +294,12 @@ class ReobservationCollector:
         z: np.ndarray,
         R: np.ndarray,
         s: np.ndarray,
+        indices: list[int] | None = None,
     ) -> None:
         """Add one frame (frames in increasing order). ``z`` (n, 3) body-frame positions,
-        ``R`` (n, 3, 3) their stated covariances, ``s`` (n, K) class probabilities."""
+        ``R`` (n, 3, 3) their stated covariances, ``s`` (n, K) class probabilities;
+        ``indices`` the detections' indices as the estimator names them (default
+        ``0..n-1``), for :meth:`landmark_pairs`."""
         if self.frame_ids and frame <= self.frame_ids[-1]:
             raise NoiseCalibrationError(f"frame {frame} after {self.frame_ids[-1]}")
         T_step = np.asarray(T_prev_curr, dtype=float)
@@ -327,6 +339,8 @@ class ReobservationCollector:
             self._frame[sl] = k
             self._head[sl] = np.arange(self._M, self._M + n)
             self._depth[sl] = 0
+            for i, idx in enumerate(range(n) if indices is None else indices):
+                self._key[(int(frame), int(idx))] = self._M + i
             self._M += n
         if self.radius is None:
             self._try_radius()
@@ -415,12 +429,56 @@ class ReobservationCollector:
         long = np.concatenate([np.zeros(len(links), bool), np.ones(len(tracks), bool)])
         return a, b, long
 
-    def terms(self) -> PairTerms:
-        """The :class:`PairTerms` of every link and track pair so far (step 2)."""
+    def terms(self, extra: tuple[np.ndarray, np.ndarray] | None = None) -> PairTerms:
+        """The :class:`PairTerms` of every link and track pair so far (step 2), plus the
+        long pairs ``extra`` (``(a, b)`` rows, e.g. :meth:`landmark_pairs`)."""
         a, b, long = self.pairs()
+        if extra is not None and len(extra[0]):
+            a = np.concatenate([a, extra[0]])
+            b = np.concatenate([b, extra[1]])
+            long = np.concatenate([long, np.ones(len(extra[0]), bool)])
+        return self.pair_terms(a, b, long)
+
+    def landmark_pairs(
+        self, groups: list[list[tuple[int, int]]], per_group: int = 8, max_travel: float = 60.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Long pairs through an estimator's own associations (DESIGN.md §2.9): ``groups``
+        lists, per landmark, the ``(frame, detection index)`` of its detections. Each group's
+        first detection pairs with up to ``per_group`` later ones (evenly spaced, at least two
+        frames later, within ``max_travel`` m of odometry path): horizons far longer than a
+        track's, over which the odometry's noise shows. The innovations are still the dead
+        reckoning's (the stated model does not enter); only the association is borrowed."""
+        path = np.asarray(self._path)
+        k_of = {f: k for k, f in enumerate(self.frame_ids)}
+        aa: list[int] = []
+        bb: list[int] = []
+        for group in groups:
+            rows = [self._key.get((int(f), int(i))) for f, i in sorted(group)]
+            rows = [r for r in rows if r is not None]
+            if len(rows) < 2:
+                continue
+            a = rows[0]
+            ka = int(self._frame[a])
+            later = [
+                r
+                for r in rows[1:]
+                if self._frame[r] >= ka + 2 and path[self._frame[r]] - path[ka] <= max_travel
+            ]
+            if not later:
+                continue
+            pick = np.unique(np.linspace(0, len(later) - 1, min(per_group, len(later))).astype(int))
+            for i in pick.tolist():
+                aa.append(a)
+                bb.append(later[i])
+        del k_of
+        return np.asarray(aa, dtype=np.int64), np.asarray(bb, dtype=np.int64)
+
+    def pair_terms(self, a: np.ndarray, b: np.ndarray, long: np.ndarray) -> PairTerms:
+        """:class:`PairTerms` of the detection pairs ``(a, b)`` (rows; ``b`` later)."""
         radius = float(self.radius) if self.radius is not None else math.nan
         if not len(a):
             return PairTerms(np.zeros((0, 3)), np.zeros((0, 4, 3, 3)), long, radius)
+        span = np.column_stack([self._frame[a], self._frame[b]])
         T = np.asarray(self._T)
         C = np.asarray(self._C)
         ka, kb = self._frame[a], self._frame[b]
@@ -445,7 +503,7 @@ class ReobservationCollector:
             A[:, c] = HA @ dC @ np.transpose(HA, (0, 2, 1))
         A[:, 3] = self._R[b] + R_ab @ self._R[a] @ np.transpose(R_ab, (0, 2, 1))
         A = 0.5 * (A + np.transpose(A, (0, 1, 3, 2)))
-        return PairTerms(r, A, long, radius)
+        return PairTerms(r, A, long, radius, span)
 
 
 def push_frame(collector: ReobservationCollector, frame: Frame) -> None:
@@ -457,7 +515,8 @@ def push_frame(collector: ReobservationCollector, frame: Frame) -> None:
     R = np.array([d.covariance for d in dets]).reshape(n, 3, 3)
     s = np.array([d.class_probs for d in dets]).reshape(n, -1) if n else np.zeros((0, 1))
     o = frame.odometry
-    collector.push(frame.index, o.T_prev_curr, o.covariance, z, R, s)
+    idx = [i if d.source_index is None else d.source_index for i, d in enumerate(dets)]
+    collector.push(frame.index, o.T_prev_curr, o.covariance, z, R, s, idx)
 
 
 # ---------------------------------------------------------------------- the fit (step 3)
@@ -510,11 +569,17 @@ def _inv_det(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _nll(
-    phi: np.ndarray, M: np.ndarray, base: np.ndarray, r: np.ndarray, A: np.ndarray, log_u: float
+    phi: np.ndarray,
+    M: np.ndarray,
+    base: np.ndarray,
+    r: np.ndarray,
+    A: np.ndarray,
+    log_u: float,
+    w: np.ndarray,
 ) -> tuple[float, np.ndarray]:
-    """Negative log-likelihood of the mixture at ``theta = base + M phi`` (``theta`` the
-    log-scales rotation, translation, detection and the outliers' logit) and its gradient in
-    ``phi``."""
+    """Weighted negative log-likelihood of the mixture at ``theta = base + M phi`` (``theta``
+    the log-scales rotation, translation, detection and the outliers' logit; ``w`` (P,) the
+    pairs' weights) and its gradient in ``phi``."""
     theta = base + M @ phi
     S, dS = _covariances(theta, A)
     dim = r.shape[1]
@@ -530,11 +595,11 @@ def _nll(
     ll = np.logaddexp(a, b)
     gam = np.exp(a - ll)  # inlier responsibility
     # d log_g / dS = -0.5 (S^-1 - u u^T), weighted by the responsibility
-    G = (-0.5 * gam)[:, None, None] * (Sinv - u[:, :, None] * u[:, None, :])
+    G = (-0.5 * w * gam)[:, None, None] * (Sinv - u[:, :, None] * u[:, None, :])
     grad = np.empty(4)
     grad[:3] = dS.reshape(3, -1) @ G.reshape(-1)
-    grad[3] = float(np.sum((1.0 - gam) - eps))
-    return -float(ll.sum()), -(M.T @ grad)
+    grad[3] = float(np.sum(w * ((1.0 - gam) - eps)))
+    return -float(w @ ll), -(M.T @ grad)
 
 
 _BASE = np.array([0.0, 0.0, 0.0, -3.0])  # the stated model, 5% wrong pairs
@@ -549,20 +614,42 @@ def _parameter_map(odometry: str) -> np.ndarray:
 
 
 def _fit(
-    r: np.ndarray, A: np.ndarray, log_u: float, M: np.ndarray
+    r: np.ndarray,
+    A: np.ndarray,
+    log_u: float,
+    M: np.ndarray,
+    w_se: np.ndarray,
+    start: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The maximum-likelihood ``theta`` (4,) under the map ``M`` and the standard errors of
-    ``phi`` (from the Hessian: central differences of the analytic gradient)."""
+    """The maximum composite-likelihood ``theta`` (4,) under the map ``M`` (every pair counted
+    once) and the standard errors of ``phi`` from the Hessian of the likelihood with the pairs
+    weighted by ``w_se`` (:func:`_overlap_weights`: the evidence the correlated pairs really
+    carry), by central differences of the analytic gradient. Without a ``start`` (a
+    ``theta``), the descent starts from the stated model and from odometry scales 50 times
+    larger and smaller, and the best is kept: where the odometry is a small part of the
+    spread the likelihood is flat around the stated value, and a descent from there alone
+    stops before the optimum."""
     bounds = [_BOUNDS[int(np.flatnonzero(col)[-1])] for col in M.T]
-    res = minimize(
-        _nll,
-        np.zeros(M.shape[1]),
-        args=(M, _BASE, r, A, log_u),
-        jac=True,
-        method="L-BFGS-B",
-        bounds=bounds,
-    )
-    phi = res.x
+    odo = np.array([bool(col[0] or col[1]) for col in M.T])
+    ones = np.ones(len(r))
+    if start is not None:
+        starts = [np.linalg.lstsq(M, np.asarray(start) - _BASE, rcond=None)[0]]
+    else:
+        starts = [np.where(odo, x, 0.0) for x in ((0.0, 4.0, -4.0) if odo.any() else (0.0,))]
+    best = None
+    for x0 in starts:
+        res = minimize(
+            _nll,
+            x0,
+            args=(M, _BASE, r, A, log_u, ones),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=bounds,
+        )
+        if best is None or res.fun < best.fun:
+            best = res
+    assert best is not None
+    phi = best.x
     k = len(phi)
     h = 1e-4
     Hm = np.empty((k, k))
@@ -570,7 +657,8 @@ def _fit(
         e = np.zeros(k)
         e[i] = h
         Hm[i] = (
-            _nll(phi + e, M, _BASE, r, A, log_u)[1] - _nll(phi - e, M, _BASE, r, A, log_u)[1]
+            _nll(phi + e, M, _BASE, r, A, log_u, w_se)[1]
+            - _nll(phi - e, M, _BASE, r, A, log_u, w_se)[1]
         ) / (2 * h)
     Hm = 0.5 * (Hm + Hm.T)
     try:
@@ -579,6 +667,37 @@ def _fit(
         var = np.full(k, np.inf)
     se = np.where(np.isfinite(var) & (var > 0), np.sqrt(np.abs(var)), np.inf)
     return _BASE + M @ phi, se
+
+
+def _overlap_weights(span: np.ndarray, long: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Weights (P,) of the pairs in the composite likelihood: 1 for a link; for a long pair,
+    ``1 / (1 + (c - 1) rho)`` with ``c`` the mean number of long pairs that span each of its
+    odometry steps and ``rho`` (P,) the odometry's share of its innovation covariance. Long
+    pairs over the same steps share that odometry noise (correlation about ``rho``), so ``c``
+    of them carry the evidence of ``c / (1 + (c - 1) rho)`` independent ones; unweighted, the
+    fit would count one drift realisation many times over and report a standard error far
+    too small."""
+    w = np.ones(len(span))
+    idx = np.flatnonzero(long)
+    if not len(idx):
+        return w
+    ka, kb = span[idx, 0], span[idx, 1]
+    n = int(span.max()) + 2
+    diff = np.zeros(n)
+    np.add.at(diff, ka + 1, 1.0)  # steps ka+1 .. kb
+    np.add.at(diff, kb + 1, -1.0)
+    cover = np.cumsum(diff)  # long pairs over step k
+    total = np.concatenate([[0.0], np.cumsum(cover)])  # total[k] = sum of cover[0..k-1]
+    mean_cover = np.maximum((total[kb + 1] - total[ka + 1]) / np.maximum(kb - ka, 1), 1.0)
+    w[idx] = 1.0 / (1.0 + (mean_cover - 1.0) * np.clip(rho[idx], 0.0, 1.0))
+    return w
+
+
+def _pair_shares(theta: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """The odometry's share (P,) of ``tr S`` of each pair at ``theta``."""
+    S, _ = _covariances(theta, A)
+    tr = np.trace(S, axis1=1, axis2=2)
+    return 1.0 - math.exp(theta[2]) * np.trace(A[:, 3], axis1=1, axis2=2) / tr
 
 
 def _informative_axes(r: np.ndarray) -> np.ndarray:
@@ -610,21 +729,28 @@ def fit_scales(
     *,
     min_pairs: int = 200,
     max_log_se: float = 0.25,
-    min_odometry_share: float = 0.1,
-    max_links: int = 4000,
+    prior_log_sd: float = 5.0,
+    min_odometry_share: float = 0.02,
+    max_links: int = 2000,
     frame: int | None = None,
 ) -> NoiseCalibration:
     """Step 3 (and 4) of the module docstring: the scale factors that make the stated model
     explain the re-observations, or the stated model with the reason it was kept.
 
-    Which factors the data identify: first one per odometry block and ``kappa``; when a block's
-    log-scale has a standard error above ``max_log_se``, one common factor on the whole
-    odometry covariance; when that is not identified either, or the odometry explains less
-    than ``min_odometry_share`` of the track pairs' innovation spread under both the stated and
-    the fitted model (the detections' noise hides it), the stated odometry covariance with
-    ``kappa`` alone. A ``kappa`` that is not identified stays 1. At most ``max_links`` links
-    (evenly spaced) enter the fit, every track pair does: the links mostly inform ``kappa``,
-    which a few thousand pin down, the track pairs the odometry."""
+    The estimate maximises the composite likelihood of all pairs; its standard errors come
+    from the likelihood with the pairs weighted by :func:`_overlap_weights` (long pairs over
+    the same odometry steps share its noise, so they carry less evidence than their number).
+    Each log-scale then has a normal prior of standard deviation ``prior_log_sd`` centred on
+    the stated model, and the scale used is the posterior mean given the estimate and its
+    standard error: where the re-observations say little about a scale (the odometry of a
+    robot whose detections are far noisier than its drift over a track), it stays near the
+    stated value; where they say much, the data decide. First
+    one factor per odometry block and ``kappa``; when a block's log-scale has a posterior
+    standard error above ``max_log_se``, one common factor on the whole odometry covariance.
+    When the odometry explains less than ``min_odometry_share`` of the long pairs' innovation
+    spread under both the stated and the fitted model, its stated covariance is kept.
+    ``kappa`` is kept at 1 when its standard error exceeds ``max_log_se``. At most
+    ``max_links`` links (evenly spaced) enter the fit, every long pair does."""
     n_links = int(np.count_nonzero(~terms.long))
     n_tracks = int(np.count_nonzero(terms.long))
     common = {"links": n_links, "track_pairs": n_tracks, "radius": terms.radius, "frame": frame}
@@ -644,28 +770,47 @@ def fit_scales(
     r = terms.r[sel][:, axes]
     A = terms.A[sel][:, :, axes][:, :, :, axes]
     long = terms.long[sel]
+    span = terms.span[sel] if len(terms.span) else np.zeros((len(sel), 2), dtype=np.int64)
     ok = np.all(np.linalg.eigvalsh(A.sum(axis=1)) > 0, axis=1)  # a pair that can be scored
-    r, A, long = r[ok], A[ok], long[ok]
+    r, A, long, span = r[ok], A[ok], long[ok], span[ok]
     dim = len(axes)
     log_u = -_log_ball(dim, terms.radius)
     fixed: list[str] = []
-    theta, se_phi = _fit(r, A, log_u, _parameter_map("blocks"))
+    # a first fit gives each long pair's odometry share, hence its weight for the errors
+    theta0, _ = _fit(r, A, log_u, _parameter_map("common"), np.ones(len(r)))
+    w = _overlap_weights(span, long, _pair_shares(theta0, A))
+    theta, se_phi = _fit(r, A, log_u, _parameter_map("blocks"), w, theta0)
     se = (float(se_phi[0]), float(se_phi[1]), float(se_phi[2]))
     odometry = "blocks"
     if max(se[:2]) > max_log_se:
         odometry = "common"
-        theta, se_phi = _fit(r, A, log_u, _parameter_map("common"))
+        theta, se_phi = _fit(r, A, log_u, _parameter_map("common"), w, theta0)
         se = (float(se_phi[0]), float(se_phi[0]), float(se_phi[1]))
     stated_odo = np.array([0.0, 0.0, theta[2], theta[3]])
     share = max(_odometry_share(theta, A[long]), _odometry_share(stated_odo, A[long]))
-    if se[0] > max_log_se or share < min_odometry_share:
+    reason = ""
+    if share < min_odometry_share:
+        reason = f"its noise is {share:.1%} of the re-observations' spread"
         odometry = "stated"
-        theta, se_phi = _fit(r, A, log_u, _parameter_map("stated"))
+        theta, se_phi = _fit(r, A, log_u, _parameter_map("stated"), w, theta0)
         se = (math.nan, math.nan, float(se_phi[0]))
         fixed += ["rotation", "translation"]
     if not se[2] <= max_log_se:
         theta[2] = 0.0
         fixed.append("detection")
+    # the prior log s ~ N(0, prior_log_sd^2) around the stated model: the posterior mean of
+    # each log-scale given the estimate and its standard error; an odometry scale that moves
+    # by less than its standard error is not a finding and stays at the stated value
+    for i in range(3):
+        if math.isfinite(se[i]):
+            theta[i] *= prior_log_sd**2 / (prior_log_sd**2 + se[i] ** 2)
+        elif i < 2 and odometry != "stated":
+            theta[i] = 0.0
+    if odometry != "stated" and all(abs(theta[i]) < se[i] for i in range(2)):
+        theta[:2] = 0.0
+        fixed += ["rotation", "translation"]
+        reason = "the data do not move it by more than its standard error"
+        odometry = "stated"
     sr, st, kap = (float(v) for v in np.exp(theta[:3]))
     scales = NoiseScales(sr, st, kap)
     # step 4: NIS of the pairs the fit explains
@@ -689,18 +834,15 @@ def fit_scales(
         "detection_pairs": int(np.count_nonzero(det)),
         "odometry_share": share,
     }
-    how = {"blocks": "one factor per block", "common": "one factor on the whole covariance"}
-    note = (
-        f"odometry: {how[odometry]}"
-        if odometry != "stated"
-        else f"odometry kept as stated: its noise is {share:.1%} of the re-observations' spread"
-        if share < min_odometry_share
-        else "odometry kept as stated: its scale is not identified"
-    )
+    how = {
+        "blocks": f"one factor per block (log standard errors {se[0]:.2g}, {se[1]:.2g})",
+        "common": f"one factor on the whole covariance (log standard error {se[0]:.2g})",
+    }
+    note = f"odometry: {how[odometry]}" if odometry != "stated" else f"odometry kept: {reason}"
     return NoiseCalibration(
         True,
         scales,
-        f"fitted from {n_links} re-observation links and {n_tracks} track pairs; {note}",
+        f"fitted from {n_links} re-observation links and {n_tracks} long pairs; {note}",
         dim=dim,
         log_se=se,
         fixed=tuple(fixed),

@@ -20,7 +20,7 @@ from bpda_slam.core.noise_calibration import (
     push_frame,
 )
 from bpda_slam.core.pipeline import run_pipeline
-from bpda_slam.core.types import Frame, Odometry
+from bpda_slam.core.types import Odometry
 from bpda_slam.datasets.base import InMemoryDataset
 from bpda_slam.datasets.registry import open_dataset
 from bpda_slam.datasets.sim.presets import models_for, parse_params
@@ -121,7 +121,8 @@ def test_fit_recovers_known_scales(
     ds = scaled(request.getfixturevalue(which), odometry, detections)
     res = fit_scales(collect(ds).terms())
     assert res.calibrated, res.message
-    assert "rotation" not in res.fixed and "translation" not in res.fixed, res.message
+    if odometry != 1.0:  # the data reject the wrongly stated odometry covariance
+        assert "rotation" not in res.fixed and "translation" not in res.fixed, res.message
     # the stated covariance is x(odometry) the true one: the fit's factor undoes it
     assert res.scales.detection * detections == pytest.approx(1.0, rel=KAPPA_TOL)
     common = np.sqrt(res.scales.rotation * res.scales.translation) * odometry
@@ -181,11 +182,27 @@ def _run(ds: InMemoryDataset, mode: str, **overrides: object) -> tuple[Estimator
 
 @pytest.fixture(scope="module")
 def office() -> InMemoryDataset:
-    return open_dataset("sim:office?frames=400&seed=2")
+    """An office whose odometry drifts enough against the detections' noise for the
+    re-observations to measure it within 300 frames."""
+    return open_dataset("sim:office?frames=300&seed=2&odom_noise=6&detection_noise=0.6")
 
 
-def test_honest_covariances_auto_matches_off(office: InMemoryDataset) -> None:
-    _, off = _run(office, "off")
+@pytest.fixture(scope="module")
+def office_off(office: InMemoryDataset) -> dict:
+    return _run(office, "off")[1]
+
+
+@pytest.fixture(scope="module")
+def office_scaled(office: InMemoryDataset) -> tuple[InMemoryDataset, Estimator, dict]:
+    """The office with odometry stated x10 (underconfident) and detections x0.25
+    (overconfident), run with calibration on."""
+    ds = scaled(office, 10.0, 0.25)
+    est, m = _run(ds, "auto", **{"calibration.min_pairs": 100})
+    return ds, est, m
+
+
+def test_honest_covariances_auto_matches_off(office: InMemoryDataset, office_off: dict) -> None:
+    off = office_off
     _, auto = _run(office, "auto")
     assert auto["calibration_detection_scale"] == pytest.approx(1.0, rel=0.25)
     assert abs(auto["landmark_f1"] - off["landmark_f1"]) <= 0.02
@@ -198,33 +215,47 @@ def test_honest_covariances_auto_matches_off(office: InMemoryDataset) -> None:
     assert off["calibration_mode"] == "off" and off["calibration_switch_frame"] is None
 
 
-def test_switch_replaces_the_backend_factors(office: InMemoryDataset) -> None:
-    """Overconfident detections (x0.25): the estimator switches early, and afterwards every
-    semantic factor in the back-end, those added before the switch included, carries the
-    calibrated covariance kappa * R_stated (kappa ~ 4), and the odometry factors theirs."""
-    ds = scaled(office, 1.0, 0.25)
-    est, m = _run(ds, "auto", **{"calibration.min_pairs": 100})
+def test_switch_replaces_the_backend_factors(
+    office_scaled: tuple[InMemoryDataset, Estimator, dict], office_off: dict
+) -> None:
+    """The estimator switches early, and afterwards every semantic factor in the back-end,
+    those added before the switch included, carries the calibrated covariance
+    kappa * R_stated (kappa ~ 4), and every odometry factor D Q_stated D (D ~ 1/sqrt(10))."""
+    ds, est, m = office_scaled
     switch = m["calibration_switch_frame"]
     assert switch is not None and switch < 100
-    kappa = est._scales.detection
-    assert kappa == pytest.approx(4.0, rel=KAPPA_TOL)
+    sc = est._scales
+    assert sc.detection == pytest.approx(4.0, rel=KAPPA_TOL)
+    assert 10.0 * np.sqrt(sc.rotation * sc.translation) == pytest.approx(1.0, rel=0.5)
     by_frame = {f.index: f for f in ds}
     handles = est.backend.detection_handles()
     early = [(k, h) for k, h in handles.items() if k[0] < switch]
     assert early
     for (frame, index), h in early[:50] + list(handles.items())[-50:]:
         R_stated = by_frame[frame].detections[index].covariance
-        np.testing.assert_allclose(est.backend.semantic_factor(h).R, kappa * R_stated)
-    D = est._scales.odometry_factor()
-    for frame in (1, switch - 1, switch + 5):
+        np.testing.assert_allclose(est.backend.semantic_factor(h).R, sc.detection * R_stated)
+    D = sc.odometry_factor()
+    for frame in (1, switch - 1, switch + 5, len(ds) - 1):
         Q = by_frame[frame].odometry.covariance
         np.testing.assert_allclose(
             est.backend.odometry_covariance(frame), Q * D[:, None] * D[None, :], rtol=1e-9
         )
-    # the overconfident run with calibration is as good as the honest one
-    _, honest = _run(office, "off")
-    assert m["landmark_f1"] >= honest["landmark_f1"] - 0.02
-    assert m["ari"] >= honest["ari"] - 0.02
+    # the wrongly stated run with calibration is as good as the honest one
+    assert m["landmark_f1"] >= office_off["landmark_f1"] - 0.02
+    assert m["ari"] >= office_off["ari"] - 0.02
+    assert m["nis_detection_stated"] > 5.0 and "too small" in m["calibration_summary"]
+
+
+def test_frame_is_not_changed_by_the_estimator(
+    office: InMemoryDataset, office_scaled: tuple[InMemoryDataset, Estimator, dict]
+) -> None:
+    """The estimator scales its own copies: the data set's frames keep the stated values."""
+    ds = office_scaled[0]
+    for f, g in zip(list(office)[:100], list(ds)[:100], strict=True):
+        for d, e in zip(f.detections, g.detections, strict=True):
+            np.testing.assert_array_equal(e.covariance, 0.25 * d.covariance)
+        if f.index:
+            np.testing.assert_array_equal(g.odometry.covariance, 10.0 * f.odometry.covariance)
 
 
 def test_backend_rescale_noise_reweights_and_solves() -> None:
@@ -253,8 +284,10 @@ def test_backend_rescale_noise_reweights_and_solves() -> None:
     assert np.allclose(be.pose(6)[:3, 3], [6.0, 0.0, 0.0], atol=1e-6)
 
 
-def test_first_pass_hook_uses_the_model_from_frame_zero(office: InMemoryDataset) -> None:
-    ds = scaled(office, 1.0, 0.25)
+def test_first_pass_hook_uses_the_model_from_frame_zero(
+    office_scaled: tuple[InMemoryDataset, Estimator, dict],
+) -> None:
+    ds = office_scaled[0]
     cfg = apply_overrides(Config(), {"calibration.first_pass": True})
     assert cfg.calibration.mode is CalibrationMode.AUTO
     est = Estimator(cfg, ds.class_names, ds.sensor)
@@ -263,18 +296,6 @@ def test_first_pass_hook_uses_the_model_from_frame_zero(office: InMemoryDataset)
     assert report["first_pass"] and report["switch_frame"] is None
     assert report["in_use"]["detection_scale"] == pytest.approx(4.0, rel=KAPPA_TOL)
     assert len(report["fits"]) == 1  # no online refits after a first pass
-    h0 = min(est.backend.detection_handles().items())
-    (frame, index), h = h0
+    (frame, index), h = min(est.backend.detection_handles().items())
     R_stated = ds[frame].detections[index].covariance
     np.testing.assert_allclose(est.backend.semantic_factor(h).R, est._scales.detection * R_stated)
-
-
-def test_frame_is_not_changed_by_the_estimator(office: InMemoryDataset) -> None:
-    """The estimator scales its own copies: the data set's frames keep the stated values."""
-    ds = scaled(office, 1.0, 0.25)
-    before = [f.detections[0].covariance.copy() for f in list(ds)[:150] if f.detections]
-    _run(ds, "auto", **{"calibration.min_pairs": 100})
-    after = [f.detections[0].covariance for f in list(ds)[:150] if f.detections]
-    for a, b in zip(before, after, strict=True):
-        np.testing.assert_array_equal(a, b)
-    assert isinstance(ds[0], Frame)
