@@ -241,6 +241,7 @@ class Backend:
         self._final: gtsam.Values | None = None  # finalize()'s result, until iSAM2 is used again
         self._delta: np.ndarray | None = None  # iSAM2's deltas after the last update
         self._isam_updates = 0  # updates of the current iSAM2 object (its relinearize_skip)
+        self._stale = False  # registry re-weighted, iSAM2 not yet rebuilt (rescale_noise)
 
         self.recoveries = 0
         self.qr_fallbacks = 0  # AUTO: Cholesky found the system indeterminate, QR took over
@@ -508,7 +509,9 @@ class Backend:
         self._relinearize_all()
 
     @_adopts_final
-    def rescale_noise(self, odometry_factor: np.ndarray, detection_scale: float) -> None:
+    def rescale_noise(
+        self, odometry_factor: np.ndarray, detection_scale: float, rebuild: bool = True
+    ) -> None:
         """Re-weight every factor already in the graph for a new noise model (DESIGN.md
         §2.9, :mod:`.noise_calibration`): each odometry ``BetweenFactorPose3`` gets the
         covariance ``D Q D`` (``D = diag(odometry_factor)``, tangent order rx..tz) and each
@@ -522,7 +525,8 @@ class Backend:
         whole Bayes tree anyway, with the bookkeeping of a removal per factor; one batch
         elimination at the current estimate is the same result for less, and the estimator
         switches models only a few times per run. Later factors are built by the caller with
-        the new model."""
+        the new model. ``rebuild=False`` (just before :meth:`finalize`, whose batch iterations
+        work from the registry) defers the rebuild to the next use of iSAM2."""
         if self._pending or self._pending_remove or self._pose_pending:
             self._submit(refresh=False)
         d = np.asarray(odometry_factor, dtype=float).reshape(6)
@@ -548,8 +552,12 @@ class Backend:
                 )
                 if not self.linearize_in_python:
                     entry.factor = entry.semantic.state.to_gtsam()
-        if self._frames:
+        if not self._frames:
+            return
+        if rebuild:
             self._relinearize_all()
+        else:
+            self._stale = True
 
     def odometry_covariance(self, frame: int) -> np.ndarray:
         """The covariance (6, 6) of the odometry factor that ends at ``frame`` (inspection)."""
@@ -567,6 +575,9 @@ class Backend:
         returns the milliseconds spent. Recovers from an indeterminate system (module
         docstring), recording the event."""
         t0 = time.perf_counter()
+        if self._stale:
+            self._stale = False
+            self._relinearize_all()
         self._submit(refresh=True)
         ms = 1e3 * (time.perf_counter() - t0)
         self.update_ms.append(ms)
@@ -595,6 +606,8 @@ class Backend:
             self.update()
         if not self._frames:
             return 0
+        if self._stale and not self.linearize_in_python:
+            self._relinearize_all()
         if self.linearize_in_python:
             try:
                 return self._batch_iterations()
@@ -997,6 +1010,7 @@ class Backend:
     # ------------------------------------------------------------------ internals: recovery
     def _relinearize_all(self) -> None:
         """Rebuild iSAM2 with every factor linearised at the current estimate."""
+        self._stale = False
         est = self._current_estimate()
         n_semantic = 0
         if self.linearize_in_python:

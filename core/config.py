@@ -11,7 +11,7 @@ import enum
 from collections.abc import Set as AbstractSet
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .types import BackendMode
 
@@ -256,6 +256,17 @@ class CalibrationConfig(_Section):
         description="a refit replaces the model in use (and re-weights the back-end) only when "
         "some scale changes by more than this fraction",
     )
+
+    @field_validator("mode", mode="before")
+    @classmethod
+    def _yaml_booleans(cls, value: Any) -> Any:
+        """YAML reads ``off`` as false (``--set calibration.mode=off``): take it as meant."""
+        if value is False:
+            return CalibrationMode.OFF.value
+        if value is True:
+            return CalibrationMode.AUTO.value
+        return value
+
     max_log_se: float = Field(
         0.25,
         gt=0,
@@ -268,6 +279,18 @@ class CalibrationConfig(_Section):
         description="standard deviation of the prior on each log-scale, centred on the stated "
         "model: a scale the re-observations barely measure stays near its stated value, one "
         "they measure well follows the data",
+    )
+    odometry_z: float = Field(
+        2.0,
+        ge=0,
+        description="an online fit changes the odometry scale only when it moves by this many "
+        "standard errors (a switch re-weights the graph and the gates of the rest of the run, "
+        "so early, noisy estimates must be clear)",
+    )
+    final_odometry_z: float = Field(
+        1.0,
+        ge=0,
+        description="the same for the fit over the whole run before the final iterations",
     )
     min_odometry_share: float = Field(
         0.02,
@@ -290,7 +313,7 @@ class CalibrationConfig(_Section):
         20, ge=1, description="frames with detections that measure the pairing radius"
     )
     max_links: int = Field(
-        2000, ge=100, description="links (evenly spaced) entering one fit; track pairs all do"
+        1000, ge=100, description="links (evenly spaced) entering one fit; track pairs all do"
     )
     landmark_pairs: bool = Field(
         True,

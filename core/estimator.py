@@ -309,7 +309,9 @@ class Estimator:
             semantic_gate=self.config.frontend.semantic_gate,
         )
 
-    def _fit(self, collector: ReobservationCollector, frame: int | None) -> NoiseCalibration:
+    def _fit(
+        self, collector: ReobservationCollector, frame: int | None, final: bool = False
+    ) -> NoiseCalibration:
         """Fit the scales to ``collector``'s links and track pairs and, with
         ``calibration.landmark_pairs``, to long pairs through the confirmed landmarks'
         associations (:meth:`ReobservationCollector.landmark_pairs`)."""
@@ -328,6 +330,7 @@ class Estimator:
             min_pairs=cal.min_pairs,
             max_log_se=cal.max_log_se,
             prior_log_sd=cal.prior_log_sd,
+            odometry_z=cal.final_odometry_z if final else cal.odometry_z,
             min_odometry_share=cal.min_odometry_share,
             max_links=cal.max_links,
             frame=frame,
@@ -351,7 +354,7 @@ class Estimator:
                 res.calibrated and res.scales.differs(self._scales, cal.switch_tolerance)
             )
             if switched:
-                self._switch(res.scales, frame.index)
+                self._switch(self._scales.adopt(res.scales, cal.switch_tolerance), frame.index)
             self._last_fit = res
             self._fits.append({"frame": frame.index, "switched": switched, **res.as_dict()})
         return self._scaled(frame)
@@ -378,16 +381,18 @@ class Estimator:
             dets.append(nd)
         return dataclasses.replace(frame, odometry=odo, detections=tuple(dets))
 
-    def _switch(self, scales: NoiseScales, frame: int | None) -> None:
+    def _switch(self, scales: NoiseScales, frame: int | None, rebuild: bool = True) -> None:
         """Switch the model in use to ``scales`` (DESIGN.md §2.9): the back-end's factors are
         re-weighted (:meth:`Backend.rescale_noise`: the odometry factors get the new
         covariance, the semantic factors the new detection scale, iSAM2 rebuilt at the current
         estimate), the landmarks' closed-form information is scaled by the change of
         ``kappa`` (their covariances follow; exact but for ``pose_inflation``), and the
-        accumulated odometry variance of the revisit test follows the new odometry scales."""
+        accumulated odometry variance of the revisit test follows the new odometry scales.
+        ``rebuild=False`` (in :meth:`finish`, right before the final batch iterations) leaves
+        the iSAM2 rebuild to the back-end's next use."""
         ratio = scales.relative_to(self._scales)
         if self.frames:
-            self.backend.rescale_noise(ratio.odometry_factor(), ratio.detection)
+            self.backend.rescale_noise(ratio.odometry_factor(), ratio.detection, rebuild)
             m = self.map
             ids = m.active_ids()
             k = ratio.detection
@@ -399,7 +404,8 @@ class Estimator:
             rt, rr = ratio.translation, ratio.rotation
             self._drift_at = {f: (t * rt, r * rr) for f, (t, r) in self._drift_at.items()}
             self._drift_now = (self._drift_now[0] * rt, self._drift_now[1] * rr)
-            self._T_prev = self.backend.pose(self.frames[-1])
+            if rebuild:
+                self._T_prev = self.backend.pose(self.frames[-1])
             self._P_prev = None
             self._revisit_due = True  # this frame's update reports the moved poses
         self._scales = scales
@@ -420,7 +426,7 @@ class Estimator:
         for f in frames:
             push_frame(collector, f)
             last = f.index
-        res = self._fit(collector, last)
+        res = self._fit(collector, last, final=True)
         if res.calibrated:
             self._switch(res.scales, None)
         self._online_calibration = False
@@ -433,7 +439,7 @@ class Estimator:
         the fits made, and a fit over all the run's re-observations with the NIS of the stated
         and the calibrated model (computed for ``mode: off`` too)."""
         final = self._final_fit or self._fit(
-            self._collector, self.frames[-1] if self.frames else None
+            self._collector, self.frames[-1] if self.frames else None, final=True
         )
         nis_assoc = {k: (v[0] / v[1] if v[1] else None) for k, v in self._assoc_nis.items()}
         mode = self.config.calibration.mode
@@ -997,13 +1003,14 @@ class Estimator:
         """
         self._final_fit = None
         if self._online_calibration and self.frames:
-            res = self._fit(self._collector, self.frames[-1])
+            res = self._fit(self._collector, self.frames[-1], final=True)
             cal = self.config.calibration
             switched = bool(
                 res.calibrated and res.scales.differs(self._scales, cal.switch_tolerance)
             )
             if switched:
-                self._switch(res.scales, self.frames[-1])
+                new = self._scales.adopt(res.scales, cal.switch_tolerance)
+                self._switch(new, self.frames[-1], rebuild=False)
             self._last_fit = self._final_fit = res
             self._fits.append({"frame": self.frames[-1], "switched": switched, **res.as_dict()})
         self.backend.finalize()

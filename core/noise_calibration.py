@@ -66,10 +66,10 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import minimize
 from scipy.special import gammaln
 
 from .relative_uncertainty import adjoint
@@ -109,6 +109,25 @@ class NoiseScales:
             self.rotation / other.rotation,
             self.translation / other.translation,
             self.detection / other.detection,
+        )
+
+    def adopt(self, other: NoiseScales, tolerance: float) -> NoiseScales:
+        """These factors with each one of ``other`` taken where it differs by more than the
+        factor ``1 + tolerance`` (a refit changes only what it really moved: every change
+        re-weights factors of the whole graph)."""
+        limit = math.log1p(tolerance)
+
+        def pick(a: float, b: float) -> float:
+            return b if abs(math.log(b / a)) > limit else a
+
+        odometry = (
+            pick(self.rotation, other.rotation) != self.rotation
+            or pick(self.translation, other.translation) != self.translation
+        )
+        return NoiseScales(
+            other.rotation if odometry else self.rotation,
+            other.translation if odometry else self.translation,
+            pick(self.detection, other.detection),
         )
 
     def differs(self, other: NoiseScales, tolerance: float) -> bool:
@@ -613,6 +632,49 @@ def _parameter_map(odometry: str) -> np.ndarray:
     return np.array(cols[odometry] + [[0, 0, 1, 0], [0, 0, 0, 1]], dtype=float).T
 
 
+def _bfgs(
+    f: Callable[[np.ndarray], tuple[float, np.ndarray]],
+    x0: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    max_iter: int = 200,
+) -> tuple[np.ndarray, float]:
+    """A small BFGS with backtracking and box bounds (by projection) for the fit's two to
+    four parameters: scipy's L-BFGS-B spent milliseconds of bookkeeping per iteration here,
+    more than the likelihood itself."""
+    x = np.clip(x0, lo, hi)
+    fx, g = f(x)
+    H = np.eye(len(x))
+    scaled = False
+    for _ in range(max_iter):
+        p = -H @ g
+        free = ~(((x <= lo) & (p < 0)) | ((x >= hi) & (p > 0)))
+        p = np.where(free, p, 0.0)
+        if not np.any(p):
+            break
+        t = 1.0
+        while True:
+            xn = np.clip(x + t * p, lo, hi)
+            fn, gn = f(xn)
+            if fn <= fx + 1e-4 * float(g @ (xn - x)) or t < 1e-8:
+                break
+            t *= 0.5
+        s, y = xn - x, gn - g
+        done = fx - fn <= 1e-10 * (1.0 + abs(fx)) and float(np.max(np.abs(s))) < 1e-7
+        x, fx, g = xn, fn, gn
+        if done or float(np.max(np.abs(np.where(free, g, 0.0)))) < 1e-6 * (1.0 + abs(fx)):
+            break
+        sy = float(s @ y)
+        if sy > 1e-12:
+            if not scaled:  # the first curvature sets the scale of the inverse Hessian
+                H = np.eye(len(x)) * sy / float(y @ y)
+                scaled = True
+            rho = 1.0 / sy
+            V = np.eye(len(x)) - rho * np.outer(s, y)
+            H = V @ H @ V.T + rho * np.outer(s, s)
+    return x, float(fx)
+
+
 def _fit(
     r: np.ndarray,
     A: np.ndarray,
@@ -626,30 +688,29 @@ def _fit(
     weighted by ``w_se`` (:func:`_overlap_weights`: the evidence the correlated pairs really
     carry), by central differences of the analytic gradient. Without a ``start`` (a
     ``theta``), the descent starts from the stated model and from odometry scales 50 times
-    larger and smaller, and the best is kept: where the odometry is a small part of the
-    spread the likelihood is flat around the stated value, and a descent from there alone
-    stops before the optimum."""
+    larger, and the best is kept: where the stated odometry is a small part of the spread
+    the likelihood is flat around it, and a descent from there alone stops before the
+    optimum (a stated odometry that is too large dominates the spread and shows at once)."""
     bounds = [_BOUNDS[int(np.flatnonzero(col)[-1])] for col in M.T]
     odo = np.array([bool(col[0] or col[1]) for col in M.T])
     ones = np.ones(len(r))
     if start is not None:
         starts = [np.linalg.lstsq(M, np.asarray(start) - _BASE, rcond=None)[0]]
     else:
-        starts = [np.where(odo, x, 0.0) for x in ((0.0, 4.0, -4.0) if odo.any() else (0.0,))]
-    best = None
+        starts = [np.where(odo, x, 0.0) for x in ((0.0, 4.0) if odo.any() else (0.0,))]
+    lo = np.array([b[0] for b in bounds])
+    hi = np.array([b[1] for b in bounds])
+
+    def f(x: np.ndarray) -> tuple[float, np.ndarray]:
+        return _nll(x, M, _BASE, r, A, log_u, ones)
+
+    best: tuple[float, np.ndarray] | None = None
     for x0 in starts:
-        res = minimize(
-            _nll,
-            x0,
-            args=(M, _BASE, r, A, log_u, ones),
-            jac=True,
-            method="L-BFGS-B",
-            bounds=bounds,
-        )
-        if best is None or res.fun < best.fun:
-            best = res
+        x, fx = _bfgs(f, np.asarray(x0, dtype=float), lo, hi)
+        if best is None or fx < best[0]:
+            best = (fx, x)
     assert best is not None
-    phi = best.x
+    phi = best[1]
     k = len(phi)
     h = 1e-4
     Hm = np.empty((k, k))
@@ -730,6 +791,7 @@ def fit_scales(
     min_pairs: int = 200,
     max_log_se: float = 0.25,
     prior_log_sd: float = 5.0,
+    odometry_z: float = 1.0,
     min_odometry_share: float = 0.02,
     max_links: int = 2000,
     frame: int | None = None,
@@ -744,7 +806,8 @@ def fit_scales(
     the stated model, and the scale used is the posterior mean given the estimate and its
     standard error: where the re-observations say little about a scale (the odometry of a
     robot whose detections are far noisier than its drift over a track), it stays near the
-    stated value; where they say much, the data decide. First
+    stated value; where they say much, the data decide. An odometry scale that moves by less
+    than ``odometry_z`` standard errors stays at the stated value. First
     one factor per odometry block and ``kappa``; when a block's log-scale has a posterior
     standard error above ``max_log_se``, one common factor on the whole odometry covariance.
     When the odometry explains less than ``min_odometry_share`` of the long pairs' innovation
@@ -806,10 +869,10 @@ def fit_scales(
             theta[i] *= prior_log_sd**2 / (prior_log_sd**2 + se[i] ** 2)
         elif i < 2 and odometry != "stated":
             theta[i] = 0.0
-    if odometry != "stated" and all(abs(theta[i]) < se[i] for i in range(2)):
+    if odometry != "stated" and all(abs(theta[i]) < odometry_z * se[i] for i in range(2)):
         theta[:2] = 0.0
         fixed += ["rotation", "translation"]
-        reason = "the data do not move it by more than its standard error"
+        reason = f"the data do not move it by {odometry_z:g} standard errors"
         odometry = "stated"
     sr, st, kap = (float(v) for v in np.exp(theta[:3]))
     scales = NoiseScales(sr, st, kap)
