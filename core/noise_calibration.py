@@ -39,7 +39,11 @@ What it does (detections and odometry only: no landmark ids, no reference trajec
    the translation block and their cross terms of ``Q``, ``H = [-[q]x, I]``, and
    ``A_det = R_b + R_ab R_a R_ab^T``. An innovation axis on which every pair has exactly zero
    residual (a planar data set embedded in SE(3): z and roll/pitch never move, whatever the
-   placeholder variances say) carries no evidence and is left out of the fit.
+   placeholder variances say) carries no evidence and is left out of the fit. Long pairs get
+   one more term, ``kappa_long A_det``: a detection's error may be steady over a few frames
+   and change with the viewpoint (the centre of a tree trunk seen from another side), which
+   links cannot show; the estimator's detection scale is ``kappa + kappa_long``, the noise
+   over the whole horizon across which a landmark is associated.
 3. **Fit** (:func:`fit_scales`). The composite likelihood of the links and long pairs under
    ``(1 - eps) N(0, S) + eps U(ball)`` (``U`` uniform over the pairing ball: wrong pairs) is
    maximised over ``log s_rot, log s_trans, log kappa`` and ``logit eps`` by L-BFGS-B with the
@@ -540,12 +544,19 @@ def push_frame(collector: ReobservationCollector, frame: Frame) -> None:
 
 # ---------------------------------------------------------------------- the fit (step 3)
 def _covariances(theta: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``S`` (P, d, d) and ``dS/dtheta_c`` (3, P, d, d) for the log-scales ``theta[:3]``."""
+    """``S`` (P, d, d) and ``dS/dtheta_c`` (4, P, d, d) for the log-scales ``theta[:3]`` and
+    ``theta[4]`` (the long pairs' extra detection scale, on ``A[:, 4]``)."""
     sr, st, kap = np.exp(theta[:3])
+    kv = math.exp(theta[4])
     x = math.sqrt(sr * st)
-    S = sr * A[:, 0] + st * A[:, 1] + x * A[:, 2] + kap * A[:, 3]
+    S = sr * A[:, 0] + st * A[:, 1] + x * A[:, 2] + kap * A[:, 3] + kv * A[:, 4]
     dS = np.stack(
-        [sr * A[:, 0] + 0.5 * x * A[:, 2], st * A[:, 1] + 0.5 * x * A[:, 2], kap * A[:, 3]]
+        [
+            sr * A[:, 0] + 0.5 * x * A[:, 2],
+            st * A[:, 1] + 0.5 * x * A[:, 2],
+            kap * A[:, 3],
+            kv * A[:, 4],
+        ]
     )
     return S, dS
 
@@ -615,21 +626,35 @@ def _nll(
     gam = np.exp(a - ll)  # inlier responsibility
     # d log_g / dS = -0.5 (S^-1 - u u^T), weighted by the responsibility
     G = (-0.5 * w * gam)[:, None, None] * (Sinv - u[:, :, None] * u[:, None, :])
-    grad = np.empty(4)
-    grad[:3] = dS.reshape(3, -1) @ G.reshape(-1)
+    gS = dS.reshape(4, -1) @ G.reshape(-1)
+    grad = np.empty(5)
+    grad[:3] = gS[:3]
     grad[3] = float(np.sum(w * ((1.0 - gam) - eps)))
+    grad[4] = gS[3]
     return -float(w @ ll), -(M.T @ grad)
 
 
-_BASE = np.array([0.0, 0.0, 0.0, -3.0])  # the stated model, 5% wrong pairs
-_BOUNDS = {0: (-14.0, 14.0), 1: (-14.0, 14.0), 2: (-14.0, 14.0), 3: (-12.0, 3.0)}
+# the stated model, 5% wrong pairs, no extra detection noise over long horizons
+_BASE = np.array([0.0, 0.0, 0.0, -3.0, -9.0])
+_BOUNDS = {
+    0: (-14.0, 14.0),
+    1: (-14.0, 14.0),
+    2: (-14.0, 14.0),
+    3: (-12.0, 3.0),
+    4: (-14.0, 5.0),
+}
 
 
 def _parameter_map(odometry: str) -> np.ndarray:
     """``M`` (4, k) for ``theta = base + M phi``: ``odometry`` ``"blocks"`` (one factor per
     block), ``"common"`` (one factor on the whole odometry covariance) or ``"stated"``."""
-    cols = {"blocks": [[1, 0, 0, 0], [0, 1, 0, 0]], "common": [[1, 1, 0, 0]], "stated": []}
-    return np.array(cols[odometry] + [[0, 0, 1, 0], [0, 0, 0, 1]], dtype=float).T
+    cols = {
+        "blocks": [[1, 0, 0, 0, 0], [0, 1, 0, 0, 0]],
+        "common": [[1, 1, 0, 0, 0]],
+        "stated": [],
+    }
+    rest = [[0, 0, 1, 0, 0], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]]
+    return np.array(cols[odometry] + rest, dtype=float).T
 
 
 def _bfgs(
@@ -637,7 +662,7 @@ def _bfgs(
     x0: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
-    max_iter: int = 200,
+    max_iter: int = 100,
 ) -> tuple[np.ndarray, float]:
     """A small BFGS with backtracking and box bounds (by projection) for the fit's two to
     four parameters: scipy's L-BFGS-B spent milliseconds of bookkeeping per iteration here,
@@ -648,17 +673,22 @@ def _bfgs(
     scaled = False
     for _ in range(max_iter):
         p = -H @ g
+        if float(g @ p) >= 0.0:  # not a descent direction: restart from steepest descent
+            H = np.eye(len(x)) * (float(np.diag(H).mean()) if scaled else 1.0)
+            p = -H @ g
         free = ~(((x <= lo) & (p < 0)) | ((x >= hi) & (p > 0)))
         p = np.where(free, p, 0.0)
         if not np.any(p):
             break
         t = 1.0
-        while True:
+        for _halving in range(30):
             xn = np.clip(x + t * p, lo, hi)
             fn, gn = f(xn)
-            if fn <= fx + 1e-4 * float(g @ (xn - x)) or t < 1e-8:
+            if fn <= fx + 1e-4 * float(g @ (xn - x)):
                 break
             t *= 0.5
+        else:
+            break  # no decrease along the direction: converged as far as it goes
         s, y = xn - x, gn - g
         done = fx - fn <= 1e-10 * (1.0 + abs(fx)) and float(np.max(np.abs(s))) < 1e-7
         x, fx, g = xn, fn, gn
@@ -758,7 +788,8 @@ def _pair_shares(theta: np.ndarray, A: np.ndarray) -> np.ndarray:
     """The odometry's share (P,) of ``tr S`` of each pair at ``theta``."""
     S, _ = _covariances(theta, A)
     tr = np.trace(S, axis1=1, axis2=2)
-    return 1.0 - math.exp(theta[2]) * np.trace(A[:, 3], axis1=1, axis2=2) / tr
+    det = math.exp(theta[2]) * A[:, 3] + math.exp(theta[4]) * A[:, 4]
+    return 1.0 - np.trace(det, axis1=1, axis2=2) / tr
 
 
 def _informative_axes(r: np.ndarray) -> np.ndarray:
@@ -775,14 +806,7 @@ def _mean_nis(r: np.ndarray, S: np.ndarray) -> float:
 
 def _odometry_share(theta: np.ndarray, A: np.ndarray) -> float:
     """Mean share of the odometry in ``tr S`` over the pairs ``A`` at ``theta``."""
-    if not len(A):
-        return 0.0
-    t_odo = theta.copy()
-    t_odo[2] = -np.inf
-    S, _ = _covariances(theta, A)
-    S_odo = S - math.exp(theta[2]) * A[:, 3]
-    tr = np.trace(S, axis1=1, axis2=2)
-    return float(np.mean(np.trace(S_odo, axis1=1, axis2=2) / tr))
+    return float(np.mean(_pair_shares(theta, A))) if len(A) else 0.0
 
 
 def fit_scales(
@@ -833,6 +857,9 @@ def fit_scales(
     r = terms.r[sel][:, axes]
     A = terms.A[sel][:, :, axes][:, :, :, axes]
     long = terms.long[sel]
+    # the fifth term: the detections' covariance again, on long pairs only (their extra
+    # noise over horizons where the object is seen from other viewpoints)
+    A = np.concatenate([A, (A[:, 3] * long[:, None, None])[:, None]], axis=1)
     span = terms.span[sel] if len(terms.span) else np.zeros((len(sel), 2), dtype=np.int64)
     ok = np.all(np.linalg.eigvalsh(A.sum(axis=1)) > 0, axis=1)  # a pair that can be scored
     r, A, long, span = r[ok], A[ok], long[ok], span[ok]
@@ -849,7 +876,7 @@ def fit_scales(
         odometry = "common"
         theta, se_phi = _fit(r, A, log_u, _parameter_map("common"), w, theta0)
         se = (float(se_phi[0]), float(se_phi[0]), float(se_phi[1]))
-    stated_odo = np.array([0.0, 0.0, theta[2], theta[3]])
+    stated_odo = np.array([0.0, 0.0, theta[2], theta[3], theta[4]])
     share = max(_odometry_share(theta, A[long]), _odometry_share(stated_odo, A[long]))
     reason = ""
     if share < min_odometry_share:
@@ -874,7 +901,11 @@ def fit_scales(
         fixed += ["rotation", "translation"]
         reason = f"the data do not move it by {odometry_z:g} standard errors"
         odometry = "stated"
-    sr, st, kap = (float(v) for v in np.exp(theta[:3]))
+    sr, st, kap_short = (float(v) for v in np.exp(theta[:3]))
+    kap_extra = math.exp(theta[4]) if theta[4] > _BASE[4] + 1.0 else 0.0
+    # the detections' covariance must cover the whole horizon over which a landmark is
+    # associated: the short-term scale plus the long pairs' extra
+    kap = kap_short + kap_extra if "detection" not in fixed else 1.0
     scales = NoiseScales(sr, st, kap)
     # step 4: NIS of the pairs the fit explains
     S_cal, _ = _covariances(theta, A)
@@ -889,13 +920,15 @@ def fit_scales(
 
     odo, det = inl & long, inl & ~long
     nis = {
-        "odometry_stated": nis_of(np.array([0.0, 0.0, theta[2], theta[3]]), odo),
+        "odometry_stated": nis_of(np.array([0.0, 0.0, theta[2], theta[3], theta[4]]), odo),
         "odometry_calibrated": nis_of(theta, odo),
-        "detection_stated": nis_of(np.array([theta[0], theta[1], 0.0, theta[3]]), det),
+        "detection_stated": nis_of(np.array([theta[0], theta[1], 0.0, theta[3], theta[4]]), det),
         "detection_calibrated": nis_of(theta, det),
         "odometry_pairs": int(np.count_nonzero(odo)),
         "detection_pairs": int(np.count_nonzero(det)),
         "odometry_share": share,
+        "detection_short_scale": kap_short,
+        "detection_long_extra": kap_extra,
     }
     how = {
         "blocks": f"one factor per block (log standard errors {se[0]:.2g}, {se[1]:.2g})",

@@ -299,3 +299,11 @@ def test_first_pass_hook_uses_the_model_from_frame_zero(
     (frame, index), h = min(est.backend.detection_handles().items())
     R_stated = ds[frame].detections[index].covariance
     np.testing.assert_allclose(est.backend.semantic_factor(h).R, est._scales.detection * R_stated)
+
+
+def test_mode_off_from_a_set_string() -> None:
+    """``--set calibration.mode=off``: YAML reads ``off`` as false; it means the mode."""
+    assert apply_overrides(Config(), ["calibration.mode=off"]).calibration.mode is (
+        CalibrationMode.OFF
+    )
+    assert Config().calibration.mode is CalibrationMode.AUTO
