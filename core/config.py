@@ -325,6 +325,13 @@ class CalibrationConfig(_Section):
     max_pair_travel: float = Field(
         60.0, gt=0, description="m of odometry path a landmark pair may span at most"
     )
+    lower_detections: bool = Field(
+        False,
+        description="apply a detection scale below 1 to the detections themselves; by "
+        "default it is applied as a ratio (the detections keep their stated covariance, the "
+        "odometry's factors are divided by it): short re-observations see only the "
+        "frame-to-frame part of a detection's error (NoiseScales.for_use)",
+    )
     first_pass: bool = Field(
         False,
         description="a source that can be read twice (a file, a simulated world) is "

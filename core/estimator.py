@@ -350,11 +350,10 @@ class Estimator:
             self._next_fit = max(
                 self._next_fit + 1, math.ceil(cal.refit_growth * self._collector.num_links)
             )
-            switched = bool(
-                res.calibrated and res.scales.differs(self._scales, cal.switch_tolerance)
-            )
+            use = res.scales.for_use(cal.lower_detections)
+            switched = bool(res.calibrated and use.differs(self._scales, cal.switch_tolerance))
             if switched:
-                self._switch(self._scales.adopt(res.scales, cal.switch_tolerance), frame.index)
+                self._switch(self._scales.adopt(use, cal.switch_tolerance), frame.index)
             self._last_fit = res
             self._fits.append({"frame": frame.index, "switched": switched, **res.as_dict()})
         return self._scaled(frame)
@@ -428,7 +427,7 @@ class Estimator:
             last = f.index
         res = self._fit(collector, last, final=True)
         if res.calibrated:
-            self._switch(res.scales, None)
+            self._switch(res.scales.for_use(self.config.calibration.lower_detections), None)
         self._online_calibration = False
         self._first_pass = res
         self._fits.append({"frame": None, "switched": res.calibrated, **res.as_dict()})
@@ -1005,11 +1004,10 @@ class Estimator:
         if self._online_calibration and self.frames:
             res = self._fit(self._collector, self.frames[-1], final=True)
             cal = self.config.calibration
-            switched = bool(
-                res.calibrated and res.scales.differs(self._scales, cal.switch_tolerance)
-            )
+            use = res.scales.for_use(cal.lower_detections)
+            switched = bool(res.calibrated and use.differs(self._scales, cal.switch_tolerance))
             if switched:
-                new = self._scales.adopt(res.scales, cal.switch_tolerance)
+                new = self._scales.adopt(use, cal.switch_tolerance)
                 self._switch(new, self.frames[-1], rebuild=False)
             self._last_fit = self._final_fit = res
             self._fits.append({"frame": self.frames[-1], "switched": switched, **res.as_dict()})

@@ -115,6 +115,20 @@ class NoiseScales:
             self.detection / other.detection,
         )
 
+    def for_use(self, lower_detections: bool = False) -> NoiseScales:
+        """The factors the estimator applies (DESIGN.md §2.9). A detection scale above 1 (the
+        stated detection covariance is too small) is applied as it is; one below 1, unless
+        ``lower_detections``, as a ratio: the detections keep their stated covariance and the
+        odometry's factors are divided by it. Short re-observations measure only the part of
+        a detection's error that changes from frame to frame; a stated covariance larger than
+        that may be deliberate (a tree trunk's centre moves with the viewpoint over a
+        landmark's life), and what the estimate needs right is the balance between odometry
+        and detections. Overconfident detections are never kept."""
+        if self.detection >= 1.0 or lower_detections:
+            return self
+        k = self.detection
+        return NoiseScales(self.rotation / k, self.translation / k, 1.0)
+
     def adopt(self, other: NoiseScales, tolerance: float) -> NoiseScales:
         """These factors with each one of ``other`` taken where it differs by more than the
         factor ``1 + tolerance`` (a refit changes only what it really moved: every change

@@ -944,14 +944,18 @@ def data_settings(calibration: dict[str, Any] | None) -> dict[str, Any]:
     ``relative_pose_scale`` turns it back into metres and radians, which is what the relative
     gate (``frontend.relative_pose_uncertainty``, DESIGN.md §2.1, docs/loop-closure.md) needs;
     with that factor the covariance is an honest, data-measured model of the odometry's
-    uncertainty, so the gate applies. The file's odometry (``calibration`` is ``None``) is a
-    placeholder 12-22 sigma too small: no setting (the gate would not be honest).
+    uncertainty, so the gate applies. Those covariances are already the model calibrated from
+    the detections' re-observations, so the estimator's own calibration (DESIGN.md §2.9) is
+    off for them: it would fit the same evidence a second time. The file's odometry
+    (``calibration`` is ``None``) is a placeholder 12-22 sigma too small: no setting (the gate
+    would not be honest), and the estimator calibrates it.
     """
     if calibration is None:
         return {}
     return {
         "frontend.relative_pose_uncertainty": True,
         "frontend.relative_pose_scale": float(calibration["relative_pose_scale"]),
+        "calibration.mode": "off",
     }
 
 

@@ -307,3 +307,12 @@ def test_mode_off_from_a_set_string() -> None:
         CalibrationMode.OFF
     )
     assert Config().calibration.mode is CalibrationMode.AUTO
+
+
+def test_a_detection_scale_below_one_is_applied_as_a_ratio() -> None:
+    """Detections found less noisy than stated keep their covariance; the odometry is scaled
+    by the ratio instead (the balance the estimate needs); too small ones are raised."""
+    use = NoiseScales(2.0, 3.0, 0.25).for_use()
+    assert (use.rotation, use.translation, use.detection) == (8.0, 12.0, 1.0)
+    assert NoiseScales(2.0, 3.0, 0.25).for_use(lower_detections=True).detection == 0.25
+    assert NoiseScales(2.0, 3.0, 4.0).for_use() == NoiseScales(2.0, 3.0, 4.0)

@@ -158,6 +158,7 @@ def test_victoria_park_states_its_odometry_units(vp_full: InMemoryDataset, tmp_p
     assert vp_full.settings == {
         "frontend.relative_pose_uncertainty": True,
         "frontend.relative_pose_scale": pytest.approx(scale),
+        "calibration.mode": "off",  # its covariances are the calibrated model already
     }
     assert vp.open_victoria_park("", {"frames": "5", "odometry": "file"}).settings == {}
     scaled = vp.open_victoria_park("", {"frames": "5", "odometry_scale": "4"})
@@ -180,7 +181,9 @@ def test_victoria_park_states_its_odometry_units(vp_full: InMemoryDataset, tmp_p
     assert set(cfg["dataset_settings"]) == {
         "frontend.relative_pose_uncertainty",
         "frontend.relative_pose_scale",
+        "calibration.mode",
     }
+    assert cfg["calibration"]["mode"] == "off"
     res = runner.invoke(app, [*args, "--no-dataset-settings"])
     assert res.exit_code == 0 and "not applied" in res.stderr
     cfg = json.loads(out.read_text())["config"]
