@@ -775,11 +775,28 @@ def test_max_frames_reads_the_start_of_the_file(logged: Logged, log: rl.RunLog) 
         open_log(logged.path, max_frames=0)
 
 
+def _chunk_body_near(data: bytes | bytearray, offset: int) -> int:
+    """An offset inside the compressed records of the first MCAP chunk that ends after
+    ``offset`` (the middle of a file may fall on a message index between chunks, which a
+    sequential reader does not need)."""
+    import struct
+
+    pos = 8  # after the magic
+    while pos + 9 <= len(data):
+        op = data[pos]
+        length = struct.unpack_from("<Q", data, pos + 1)[0]
+        end = pos + 9 + length
+        if op == 0x06 and end > offset:  # a chunk: corrupt the middle of its body
+            return pos + 9 + length // 2
+        pos = end
+    raise AssertionError("no chunk after the offset")
+
+
 def test_corrupted_chunk_stops_the_reading_there(
     logged: Logged, log: rl.RunLog, tmp_path: Path
 ) -> None:
     data = bytearray(logged.path.read_bytes())
-    middle = len(data) // 2
+    middle = _chunk_body_near(data, len(data) // 2)
     data[middle : middle + 64] = bytes(64)
     bad = tmp_path / "corrupt.mcap"
     bad.write_bytes(bytes(data))
