@@ -241,6 +241,7 @@ class Backend:
         self._final: gtsam.Values | None = None  # finalize()'s result, until iSAM2 is used again
         self._delta: np.ndarray | None = None  # iSAM2's deltas after the last update
         self._isam_updates = 0  # updates of the current iSAM2 object (its relinearize_skip)
+        self._stale = False  # registry re-weighted, iSAM2 not yet rebuilt (rescale_noise)
 
         self.recoveries = 0
         self.qr_fallbacks = 0  # AUTO: Cholesky found the system indeterminate, QR took over
@@ -507,6 +508,66 @@ class Backend:
         self._estimate = est
         self._relinearize_all()
 
+    @_adopts_final
+    def rescale_noise(
+        self, odometry_factor: np.ndarray, detection_scale: float, rebuild: bool = True
+    ) -> None:
+        """Re-weight every factor already in the graph for a new noise model (DESIGN.md
+        §2.9, :mod:`.noise_calibration`): each odometry ``BetweenFactorPose3`` gets the
+        covariance ``D Q D`` (``D = diag(odometry_factor)``, tangent order rx..tz) and each
+        semantic factor the detection covariance ``detection_scale * R`` (its null component
+        follows, being ``R`` times ``null_sigma_scale**2``).
+
+        How: pending changes are submitted, the registry's factors are replaced in place and
+        iSAM2 is rebuilt from the registry at the current estimate (as :meth:`reinitialize`
+        does), not updated through factor removal. A new noise model changes every factor of
+        the graph, so removing and re-adding them all through iSAM2 would re-eliminate the
+        whole Bayes tree anyway, with the bookkeeping of a removal per factor; one batch
+        elimination at the current estimate is the same result for less, and the estimator
+        switches models only a few times per run. Later factors are built by the caller with
+        the new model. ``rebuild=False`` (just before :meth:`finalize`, whose batch iterations
+        work from the registry) defers the rebuild to the next use of iSAM2."""
+        if self._pending or self._pending_remove or self._pose_pending:
+            self._submit(refresh=False)
+        d = np.asarray(odometry_factor, dtype=float).reshape(6)
+        k = float(detection_scale)
+        rescale_odometry = not np.all(d == 1.0)
+        for entry in self._entries.values():
+            if entry.kind == "odometry" and rescale_odometry:
+                old = entry.factor
+                cov = old.noiseModel().covariance() * d[:, None] * d[None, :]
+                entry.factor = gtsam.BetweenFactorPose3(
+                    *entry.keys, old.measured(), gtsam.noiseModel.Gaussian.Covariance(cov)
+                )
+            elif entry.semantic is not None and k != 1.0:
+                spec = entry.semantic
+                entry.semantic = self._build(
+                    spec.frame,
+                    spec.detection_index,
+                    spec.z,
+                    spec.R * k,
+                    spec.candidates,
+                    spec.null_weight,
+                    spec.decouple_pose,
+                )
+                if not self.linearize_in_python:
+                    entry.factor = entry.semantic.state.to_gtsam()
+        if not self._frames:
+            return
+        if rebuild:
+            self._relinearize_all()
+        else:
+            self._stale = True
+
+    def odometry_covariance(self, frame: int) -> np.ndarray:
+        """The covariance (6, 6) of the odometry factor that ends at ``frame`` (inspection)."""
+        key = X(int(frame))
+        for h in self._refs.get(key, ()):
+            entry = self._entries[h]
+            if entry.kind == "odometry" and entry.keys[1] == key:
+                return np.asarray(entry.factor.noiseModel().covariance())
+        raise BackendError(f"frame {frame}: no odometry factor ends there")
+
     # ------------------------------------------------------------------ solving
     @_adopts_final
     def update(self) -> float:
@@ -514,6 +575,9 @@ class Backend:
         returns the milliseconds spent. Recovers from an indeterminate system (module
         docstring), recording the event."""
         t0 = time.perf_counter()
+        if self._stale:
+            self._stale = False
+            self._relinearize_all()
         self._submit(refresh=True)
         ms = 1e3 * (time.perf_counter() - t0)
         self.update_ms.append(ms)
@@ -542,6 +606,8 @@ class Backend:
             self.update()
         if not self._frames:
             return 0
+        if self._stale and not self.linearize_in_python:
+            self._relinearize_all()
         if self.linearize_in_python:
             try:
                 return self._batch_iterations()
@@ -944,6 +1010,7 @@ class Backend:
     # ------------------------------------------------------------------ internals: recovery
     def _relinearize_all(self) -> None:
         """Rebuild iSAM2 with every factor linearised at the current estimate."""
+        self._stale = False
         est = self._current_estimate()
         n_semantic = 0
         if self.linearize_in_python:
