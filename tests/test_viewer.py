@@ -871,3 +871,22 @@ def test_serve_log_announces_its_url(
         assert f"bpda-slam viewer ({run['path']}): {handle.url}" in capsys.readouterr().out
     finally:
         handle.stop()
+
+
+def test_metrics_table_shows_the_noise_calibration() -> None:
+    """The metrics table carries the NIS of the stated and the calibrated model and the
+    calibration's sentence (docs/calibration.md), from a real run's metrics."""
+    from types import SimpleNamespace
+
+    from bpda_slam.app.run import build_config
+    from bpda_slam.app.run import run as run_dataset
+    from bpda_slam.viewer.app import metrics_table_html
+    from bpda_slam.viewer.rerun import Toggles, Variant
+
+    metrics = run_dataset("sim:office?frames=80", build_config()).metrics
+    assert metrics["nis_dim"] in (2, 3) and metrics.get("calibration_summary")
+    v = Variant("base", {}, SimpleNamespace(metrics=metrics), "finished")  # type: ignore[arg-type]
+    table = metrics_table_html(v, None, Toggles.from_config({}))
+    assert "odometry NIS, stated covariance" in table and "detection NIS, calibrated" in table
+    assert f"{metrics['nis_detection_stated']:.4g}" in table
+    assert 'id="bpda-calibration"' in table and "noise calibration:" in table

@@ -19,6 +19,7 @@ newest requested frame.
 
 from __future__ import annotations
 
+import html
 import sys
 import threading
 import time
@@ -860,6 +861,12 @@ def metrics_table_html(current: Variant, ghost: Variant | None, base: Toggles) -
         if ghost is not None
         else ""
     )
+    sentence = None if cur is None else cur.get("calibration_summary")
+    if sentence:  # how wrong the stated covariances are (docs/calibration.md)
+        note += (
+            '<div id="bpda-calibration" style="font-size:0.75em;color:#444">'
+            f"noise calibration: {html.escape(str(sentence))}</div>"
+        )
     return (
         '<table id="bpda-metrics" style="width:100%;font-size:0.8em;border-collapse:collapse">'
         f'<thead><tr style="text-align:left">{head}</tr></thead><tbody>{"".join(rows)}</tbody>'

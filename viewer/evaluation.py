@@ -24,6 +24,11 @@ TABLE_ROWS: tuple[tuple[str, str, int], ...] = (
     ("num_landmarks", "landmarks (confirmed)", 0),
     ("ari", "ARI", +1),
     ("runtime_s", "runtime (s)", -1),
+    ("nis_dim", "NIS expected (consistent model)", 0),
+    ("nis_odometry_stated", "odometry NIS, stated covariance", 0),
+    ("nis_odometry_calibrated", "odometry NIS, calibrated", 0),
+    ("nis_detection_stated", "detection NIS, stated covariance", 0),
+    ("nis_detection_calibrated", "detection NIS, calibrated", 0),
 )
 """Rows of the viewer's metrics table: key, label, and whether higher (+1) or lower (-1) is
 better (0: neither)."""
