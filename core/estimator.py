@@ -365,13 +365,15 @@ class Estimator:
         if sc is STATED or sc.is_identity:
             return frame
         odo = frame.odometry
-        if self._T_prev is not None:
+        if self._T_prev is not None and (sc.rotation != 1.0 or sc.translation != 1.0):
             odo = object.__new__(Odometry)
             odo.__dict__.update(
                 T_prev_curr=frame.odometry.T_prev_curr,
                 covariance=sc.odometry_covariance(frame.odometry.covariance),
             )
         k = sc.detection
+        if k == 1.0:  # the detections keep their stated covariances: no copies
+            return frame if odo is frame.odometry else dataclasses.replace(frame, odometry=odo)
         dets = []
         for d in frame.detections:
             nd = object.__new__(Detection)

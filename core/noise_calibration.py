@@ -559,20 +559,28 @@ def push_frame(collector: ReobservationCollector, frame: Frame) -> None:
 # ---------------------------------------------------------------------- the fit (step 3)
 def _covariances(theta: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``S`` (P, d, d) and ``dS/dtheta_c`` (4, P, d, d) for the log-scales ``theta[:3]`` and
-    ``theta[4]`` (the long pairs' extra detection scale, on ``A[:, 4]``)."""
+    ``theta[4]`` (the long pairs' extra detection scale, on ``A[4]``); ``A`` (5, P, d, d)
+    holds the terms one after the other (:func:`_by_term`), so that every term is one
+    contiguous block."""
     sr, st, kap = np.exp(theta[:3])
     kv = math.exp(theta[4])
     x = math.sqrt(sr * st)
-    S = sr * A[:, 0] + st * A[:, 1] + x * A[:, 2] + kap * A[:, 3] + kv * A[:, 4]
+    S = sr * A[0] + st * A[1] + x * A[2] + kap * A[3] + kv * A[4]
     dS = np.stack(
         [
-            sr * A[:, 0] + 0.5 * x * A[:, 2],
-            st * A[:, 1] + 0.5 * x * A[:, 2],
-            kap * A[:, 3],
-            kv * A[:, 4],
+            sr * A[0] + 0.5 * x * A[2],
+            st * A[1] + 0.5 * x * A[2],
+            kap * A[3],
+            kv * A[4],
         ]
     )
     return S, dS
+
+
+def _by_term(A: np.ndarray) -> np.ndarray:
+    """``A`` (P, 5, d, d) as (5, P, d, d), each term contiguous (what :func:`_covariances`
+    takes)."""
+    return np.ascontiguousarray(np.moveaxis(A, 1, 0))
 
 
 def _log_ball(dim: int, radius: float) -> float:
@@ -623,9 +631,14 @@ def _nll(
 ) -> tuple[float, np.ndarray]:
     """Weighted negative log-likelihood of the mixture at ``theta = base + M phi`` (``theta``
     the log-scales rotation, translation, detection and the outliers' logit; ``w`` (P,) the
-    pairs' weights) and its gradient in ``phi``."""
+    pairs' weights) and its gradient in ``phi``. ``A`` (5, P, d, d) as :func:`_covariances`
+    takes it; ``S`` and the gradient are each one product with the terms laid out as rows."""
     theta = base + M @ phi
-    S, dS = _covariances(theta, A)
+    sr, st, kap = np.exp(theta[:3])
+    kv = math.exp(theta[4])
+    x = math.sqrt(sr * st)
+    flat = A.reshape(5, -1)
+    S = (np.array([sr, st, x, kap, kv]) @ flat).reshape(A.shape[1:])
     dim = r.shape[1]
     Sinv, det = _inv_det(S)
     if not np.all(det > 0):
@@ -640,11 +653,13 @@ def _nll(
     gam = np.exp(a - ll)  # inlier responsibility
     # d log_g / dS = -0.5 (S^-1 - u u^T), weighted by the responsibility
     G = (-0.5 * w * gam)[:, None, None] * (Sinv - u[:, :, None] * u[:, None, :])
-    gS = dS.reshape(4, -1) @ G.reshape(-1)
+    gA = flat @ G.reshape(-1)  # dS/dtheta_c is a combination of the terms (_covariances)
     grad = np.empty(5)
-    grad[:3] = gS[:3]
+    grad[0] = sr * gA[0] + 0.5 * x * gA[2]
+    grad[1] = st * gA[1] + 0.5 * x * gA[2]
+    grad[2] = kap * gA[3]
     grad[3] = float(np.sum(w * ((1.0 - gam) - eps)))
-    grad[4] = gS[3]
+    grad[4] = kv * gA[4]
     return -float(w @ ll), -(M.T @ grad)
 
 
@@ -802,7 +817,7 @@ def _pair_shares(theta: np.ndarray, A: np.ndarray) -> np.ndarray:
     """The odometry's share (P,) of ``tr S`` of each pair at ``theta``."""
     S, _ = _covariances(theta, A)
     tr = np.trace(S, axis1=1, axis2=2)
-    det = math.exp(theta[2]) * A[:, 3] + math.exp(theta[4]) * A[:, 4]
+    det = math.exp(theta[2]) * A[3] + math.exp(theta[4]) * A[4]
     return 1.0 - np.trace(det, axis1=1, axis2=2) / tr
 
 
@@ -820,7 +835,7 @@ def _mean_nis(r: np.ndarray, S: np.ndarray) -> float:
 
 def _odometry_share(theta: np.ndarray, A: np.ndarray) -> float:
     """Mean share of the odometry in ``tr S`` over the pairs ``A`` at ``theta``."""
-    return float(np.mean(_pair_shares(theta, A))) if len(A) else 0.0
+    return float(np.mean(_pair_shares(theta, A))) if A.shape[1] else 0.0
 
 
 def fit_scales(
@@ -876,7 +891,8 @@ def fit_scales(
     A = np.concatenate([A, (A[:, 3] * long[:, None, None])[:, None]], axis=1)
     span = terms.span[sel] if len(terms.span) else np.zeros((len(sel), 2), dtype=np.int64)
     ok = np.all(np.linalg.eigvalsh(A.sum(axis=1)) > 0, axis=1)  # a pair that can be scored
-    r, A, long, span = r[ok], A[ok], long[ok], span[ok]
+    r, long, span = r[ok], long[ok], span[ok]
+    A = _by_term(A[ok])
     dim = len(axes)
     log_u = -_log_ball(dim, terms.radius)
     fixed: list[str] = []
@@ -891,7 +907,7 @@ def fit_scales(
         theta, se_phi = _fit(r, A, log_u, _parameter_map("common"), w, theta0)
         se = (float(se_phi[0]), float(se_phi[0]), float(se_phi[1]))
     stated_odo = np.array([0.0, 0.0, theta[2], theta[3], theta[4]])
-    share = max(_odometry_share(theta, A[long]), _odometry_share(stated_odo, A[long]))
+    share = max(_odometry_share(theta, A[:, long]), _odometry_share(stated_odo, A[:, long]))
     reason = ""
     if share < min_odometry_share:
         reason = f"its noise is {share:.1%} of the re-observations' spread"
@@ -930,7 +946,7 @@ def fit_scales(
     inl = (math.log1p(-eps) + log_g) >= (math.log(eps) + log_u)
 
     def nis_of(t: np.ndarray, which: np.ndarray) -> float:
-        return _mean_nis(r[which], _covariances(t, A[which])[0])
+        return _mean_nis(r[which], _covariances(t, A[:, which])[0])
 
     odo, det = inl & long, inl & ~long
     nis = {
