@@ -326,7 +326,7 @@ class Estimator:
             ]
             extra = collector.landmark_pairs(groups, cal.pairs_per_landmark, cal.max_pair_travel)
         return fit_scales(
-            collector.terms(extra),
+            collector.terms(extra, cal.max_links),
             min_pairs=cal.min_pairs,
             max_log_se=cal.max_log_se,
             prior_log_sd=cal.prior_log_sd,

@@ -68,6 +68,7 @@ track (a slowly varying bias looks like white noise of the wrong size here).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable
@@ -168,13 +169,16 @@ class PairTerms:
     step 2): ``r`` (P, 3) in frame ``k'``; ``A`` (P, 4, 3, 3) the terms ``A_rr``, ``A_tt``,
     ``A_rt``, ``A_det``; ``long`` (P,) true for long pairs (tracks, landmarks), false for
     links; ``radius`` the pairing radius (m); ``span`` (P, 2) the pair's frames ``(k, k')``
-    (the collector's frame numbers, 0, 1, ...)."""
+    (the collector's frame numbers, 0, 1, ...); ``links`` the number of links found when
+    only an even subset of them is carried (:meth:`ReobservationCollector.terms` with
+    ``max_links``), ``None`` when every link is."""
 
     r: np.ndarray
     A: np.ndarray
     long: np.ndarray
     radius: float
     span: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    links: int | None = None
 
     def __len__(self) -> int:
         return len(self.r)
@@ -466,15 +470,30 @@ class ReobservationCollector:
         long = np.concatenate([np.zeros(len(links), bool), np.ones(len(tracks), bool)])
         return a, b, long
 
-    def terms(self, extra: tuple[np.ndarray, np.ndarray] | None = None) -> PairTerms:
+    def terms(
+        self, extra: tuple[np.ndarray, np.ndarray] | None = None, max_links: int | None = None
+    ) -> PairTerms:
         """The :class:`PairTerms` of every link and track pair so far (step 2), plus the
-        long pairs ``extra`` (``(a, b)`` rows, e.g. :meth:`landmark_pairs`)."""
+        long pairs ``extra`` (``(a, b)`` rows, e.g. :meth:`landmark_pairs`). With
+        ``max_links``, of more links only the evenly spaced ones :func:`fit_scales` would
+        keep under the same ``max_links`` (the terms of the others are not computed; the
+        result counts them all in ``links``)."""
         a, b, long = self.pairs()
         if extra is not None and len(extra[0]):
             a = np.concatenate([a, extra[0]])
             b = np.concatenate([b, extra[1]])
             long = np.concatenate([long, np.ones(len(extra[0]), bool)])
-        return self.pair_terms(a, b, long)
+        n_links = int(np.count_nonzero(~long))
+        if max_links is None or n_links <= max_links:
+            return self.pair_terms(a, b, long)
+        link_idx = np.flatnonzero(~long)
+        keep = np.concatenate(
+            [
+                link_idx[np.linspace(0, n_links - 1, max_links).astype(np.int64)],
+                np.flatnonzero(long),
+            ]
+        )
+        return dataclasses.replace(self.pair_terms(a[keep], b[keep], long[keep]), links=n_links)
 
     def landmark_pairs(
         self, groups: list[list[tuple[int, int]]], per_group: int = 8, max_travel: float = 60.0
@@ -867,7 +886,7 @@ def fit_scales(
     spread under both the stated and the fitted model, its stated covariance is kept.
     ``kappa`` is kept at 1 when its standard error exceeds ``max_log_se``. At most
     ``max_links`` links (evenly spaced) enter the fit, every long pair does."""
-    n_links = int(np.count_nonzero(~terms.long))
+    n_links = int(np.count_nonzero(~terms.long)) if terms.links is None else int(terms.links)
     n_tracks = int(np.count_nonzero(terms.long))
     common = {"links": n_links, "track_pairs": n_tracks, "radius": terms.radius, "frame": frame}
     if n_links < min_pairs:
