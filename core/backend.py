@@ -75,6 +75,7 @@ from .factors import (
     detection_table,
     linearize_detections,
     linearize_table,
+    table_costs,
 )
 from .types import Odometry
 
@@ -86,6 +87,14 @@ _NEAR_VARIABLE = re.compile(r"near variable\s+(\d+)")
 
 
 _M = TypeVar("_M", bound=Callable[..., Any])
+
+# Levenberg-Marquardt damping of the final solve (Backend._batch_iterations)
+_LAMBDA_INITIAL = 1e-3
+_LAMBDA_MIN = 1e-6  # a kept damped step lowers lambda; below this plain Gauss-Newton again
+_LAMBDA_MAX = 1e8  # no descent up to this: the estimate is a local optimum of the model
+_MIN_DIAGONAL = 1e-6  # Marquardt scaling floor for a variable the Hessian barely constrains
+_TINY = 1e-300
+_UNIT = {d: gtsam.noiseModel.Unit.Create(d) for d in (3, 6)}
 
 
 def _adopts_final(method: _M) -> _M:
@@ -195,6 +204,7 @@ class Backend:
         relinearize_skip: int = 1,
         final_max_iterations: int = 20,
         final_tolerance: float = 1e-5,
+        final_cost_tolerance: float = 1e-10,
         recovery_prior_sigma: float = 10.0,
         max_recovery_attempts: int = 10,
         linearize_in_python: bool = True,
@@ -206,6 +216,8 @@ class Backend:
         self.relinearize_skip = int(relinearize_skip)
         self.final_max_iterations = int(final_max_iterations)
         self.final_tolerance = float(final_tolerance)
+        self.final_cost_tolerance = float(final_cost_tolerance)
+        self.final_costs: list[float] = []  # total cost before and after each kept final step
         self.recovery_prior_sigma = float(recovery_prior_sigma)
         self.max_recovery_attempts = int(max_recovery_attempts)
         self.linearize_in_python = bool(linearize_in_python)
@@ -262,6 +274,7 @@ class Backend:
             relinearize_skip=config.relinearize_skip,
             final_max_iterations=config.final_max_iterations,
             final_tolerance=config.final_tolerance,
+            final_cost_tolerance=config.final_cost_tolerance,
             recovery_prior_sigma=config.recovery_prior_sigma,
             factorization=config.factorization,
         )
@@ -631,13 +644,26 @@ class Backend:
         return self.final_max_iterations
 
     def _batch_iterations(self) -> int:
-        """Gauss-Newton on the whole graph, outside iSAM2: per iteration the odometry and
-        prior factors linearised by GTSAM, the semantic factors by
-        :func:`.linearize_table` (bare Jacobian factors), one multifrontal solve, one
-        retraction. The same steps as rebuilding iSAM2 at every iteration (each rebuild is
-        a batch solve of the same linear system) without building an iSAM2 or wrapping a
-        factor for it: the final iterations took ~1 s of a 1,200-frame ``sim:office`` run
-        that way. Raises GTSAM's error on an indeterminate system (nothing is changed)."""
+        """A descent solve of the whole graph outside iSAM2 (DESIGN.md §3), started from the
+        incremental estimate: per iteration the odometry and prior factors linearised by
+        GTSAM, the semantic factors by :func:`.linearize_table` (bare Jacobian factors), one
+        multifrontal solve, one retraction: Gauss-Newton, the same linear system as
+        rebuilding iSAM2 at every iteration without building an iSAM2.
+
+        A step is kept only when it lowers the total cost (:meth:`_total_cost`: the GTSAM
+        factors' ``error`` plus each semantic factor's ``0.5*||e_k||^2 + (c_k - c_min)`` at
+        its winning component). Otherwise the same linearisation is solved again with
+        Levenberg-Marquardt damping ``lambda * diag(H)`` (Marquardt's scaling, one prior-like
+        Jacobian factor per variable), ``lambda`` raised tenfold until the cost goes down
+        and lowered tenfold after each kept damped step (back to plain Gauss-Newton below
+        ``_LAMBDA_MIN``). So every kept step lowers the cost and the result never costs more
+        than the incremental estimate; when plain Gauss-Newton lowers the cost at every step
+        the iterations are exactly the former ones. Stops when the estimate changes by less
+        than ``final_tolerance``, when the cost falls by less than ``final_cost_tolerance``
+        relative to it, when no ``lambda`` up to ``_LAMBDA_MAX`` lowers the cost (a local
+        optimum of the linearisation's model) or after ``final_max_iterations``. Sets
+        :attr:`final_costs` (the cost before and after each kept step). Raises GTSAM's error
+        on an indeterminate undamped first system (nothing is changed)."""
         est = gtsam.Values(self._current_estimate())
         semantic = [e for e in self._entries.values() if e.semantic is not None]
         for entry in semantic:  # held landmarks a component refers to
@@ -648,21 +674,60 @@ class Backend:
                 others.add(entry.factor)
         table = detection_table([e.semantic.factor for e in semantic]) if semantic else None
         prev = _arrays(est)
+        cost = self._total_cost(others, table, est)
+        costs = [cost]
+        lam = 0.0
         used = self.final_max_iterations
         for it in range(1, self.final_max_iterations + 1):
             linear = others.linearize(est)
             if table is not None:  # the table does not depend on the estimate: built once
                 for lin in linearize_table(table, est, containers=False):
                     linear.add(lin.factor)
-            est = est.retract(linear.optimize())
-            cur = _arrays(est)
-            change = _max_change(prev, cur)
-            prev = cur
-            if change < self.final_tolerance:
+            diagonal: dict[int, np.ndarray] | None = None
+            accepted = False
+            while True:
+                if lam > 0.0:
+                    if diagonal is None:
+                        diagonal = _hessian_diagonal(linear)
+                    system = _damped(linear, diagonal, lam)
+                else:
+                    system = linear
+                candidate = est.retract(system.optimize())
+                cur = _arrays(candidate)
+                change = _max_change(prev, cur)
+                new_cost = self._total_cost(others, table, candidate)
+                if new_cost <= cost:
+                    accepted = True
+                    if lam > 0.0:
+                        lam = 0.0 if lam / 10.0 < _LAMBDA_MIN else lam / 10.0
+                    break
+                if change < self.final_tolerance:  # a step this small: converged
+                    break
+                lam = _LAMBDA_INITIAL if lam == 0.0 else 10.0 * lam
+                if lam > _LAMBDA_MAX:  # no step lowers the cost: a local optimum
+                    break
+            if not accepted:
                 used = it
                 break
+            relative = (cost - new_cost) / max(abs(cost), _TINY)
+            est, prev, cost = candidate, cur, new_cost
+            costs.append(cost)
+            if change < self.final_tolerance or relative < self.final_cost_tolerance:
+                used = it
+                break
+        self.final_costs = costs
         self._final = est
         return used
+
+    @staticmethod
+    def _total_cost(others: gtsam.NonlinearFactorGraph, table: Any, values: gtsam.Values) -> float:
+        """The cost the final solve descends (DESIGN.md §3): ``others.error(values)`` (the
+        odometry, prior and recovery factors, ``0.5*||whitened residual||^2`` each) plus
+        :func:`.table_costs` of the semantic factors."""
+        total = float(others.error(values))
+        if table is not None:
+            total += float(table_costs(table, values).sum())
+        return total
 
     def _adopt_final(self) -> None:
         """After :meth:`finalize`'s batch iterations, before iSAM2 is used again: rebuild it
@@ -1191,6 +1256,42 @@ class Backend:
 
     def _estimate_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return _arrays(self._current_estimate())
+
+
+def _hessian_diagonal(linear: gtsam.GaussianFactorGraph) -> dict[int, np.ndarray]:
+    """The diagonal of ``A^T A`` of the whitened linear system, per variable (GTSAM's
+    ``hessianDiagonal`` is not in the Python wrapper): the column sums of squares of each
+    factor's whitened Jacobian blocks, poses 6 columns, landmarks 3."""
+    out: dict[int, np.ndarray] = {}
+    for i in range(linear.size()):
+        factor = linear.at(i)
+        if factor is None:
+            continue
+        A, _b = factor.jacobian()
+        sq = np.einsum("ij,ij->j", A, A)
+        col = 0
+        keys = factor.keys()
+        for key in keys:
+            dim = 3 if _is_landmark(key) else 6
+            block = sq[col : col + dim]
+            col += dim
+            prev = out.get(key)
+            out[key] = block.copy() if prev is None else prev + block
+    return out
+
+
+def _damped(
+    linear: gtsam.GaussianFactorGraph, diagonal: dict[int, np.ndarray], lam: float
+) -> gtsam.GaussianFactorGraph:
+    """``linear`` with Levenberg-Marquardt damping: one Jacobian factor
+    ``sqrt(lam * max(diag(H), _MIN_DIAGONAL)) * dx = 0`` per variable (DESIGN.md §3,
+    :meth:`Backend._batch_iterations`)."""
+    damped = linear.clone()
+    for key, diag in diagonal.items():
+        d = np.maximum(diag, _MIN_DIAGONAL)
+        A = np.diag(np.sqrt(lam * d))
+        damped.add(gtsam.JacobianFactor(key, A, np.zeros(d.size), _UNIT[d.size]))
+    return damped
 
 
 def _arrays(est: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:

@@ -194,6 +194,11 @@ class BackendConfig(_Section):
     )
     final_max_iterations: int = Field(20, ge=0)
     final_tolerance: float = Field(1e-5, gt=0, description="m/rad change that ends iteration")
+    final_cost_tolerance: float = Field(
+        1e-10,
+        ge=0,
+        description="relative decrease of the total cost that ends the final solve",
+    )
     recovery_prior_sigma: float = Field(10.0, gt=0, description="weak prior used on recovery")
     update_every: int = Field(
         5,

@@ -593,13 +593,14 @@ def linearize_detections(
     return linearize_table(detection_table(factors), values, containers)
 
 
-def linearize_table(
-    table: DetectionTable, values: gtsam.Values, containers: bool = True
-) -> list[LinearizedMixture]:
-    """The vectorised linearisation at ``values`` of the ``len(table.sizes)`` factors of
-    ``table``: each factor's winner (its first component of smallest cost), its whitened
-    residual and Jacobians (as :meth:`MaxMixtureFactor.linearize`), one GTSAM factor each."""
-    sizes, Wc, cc, extra, ckeys, xkeys, z_rows, decouple = table
+def _table_residuals(
+    table: DetectionTable, values: gtsam.Values
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...], tuple[np.ndarray, ...], np.ndarray]:
+    """Every component of ``table`` at ``values``: the factor index of each component, the
+    pose matrices (n, 4, 4) per factor, the predicted body-frame point ``(qx, qy, qz)``, the
+    whitened residual ``(a, b, d)`` and the cost ``0.5*||W_k e_k||^2 + c_k`` (C,)
+    (DESIGN.md §3)."""
+    sizes, Wc, cc, _extra, ckeys, xkeys, z_rows, _decouple = table
     n = len(sizes)
     fidx = np.repeat(np.arange(n), sizes)
     # one matrix per distinct pose, one point per distinct landmark
@@ -629,6 +630,31 @@ def linearize_table(
     b = w10 * e0 + w11 * e1
     d = w20 * e0 + w21 * e1 + w22 * e2
     cost = 0.5 * (a * a + b * b + d * d) + cc
+    return fidx, M, (qx, qy, qz), (a, b, d), cost
+
+
+def table_costs(table: DetectionTable, values: gtsam.Values) -> np.ndarray:
+    """Each factor's cost at ``values`` (n,), vectorised over :func:`linearize_table`'s
+    arithmetic: ``0.5*||e_k||^2_{R_k} + (c_k - c_min)`` at its winning component, i.e.
+    ``0.5*||r||^2`` of the residual it linearises to (DESIGN.md §3), the quantity a GTSAM
+    factor's ``error()`` reports. The sum with the GTSAM factors' ``graph.error(values)`` is
+    the total cost :meth:`.Backend.finalize` descends."""
+    if not table.sizes:
+        return np.zeros(0)
+    _fidx, _M, _q, _r, cost = _table_residuals(table, values)
+    starts = np.cumsum([0, *table.sizes[:-1]])
+    return np.minimum.reduceat(cost, starts) - np.minimum.reduceat(table.c, starts)
+
+
+def linearize_table(
+    table: DetectionTable, values: gtsam.Values, containers: bool = True
+) -> list[LinearizedMixture]:
+    """The vectorised linearisation at ``values`` of the ``len(table.sizes)`` factors of
+    ``table``: each factor's winner (its first component of smallest cost), its whitened
+    residual and Jacobians (as :meth:`MaxMixtureFactor.linearize`), one GTSAM factor each."""
+    sizes, Wc, _c, extra, ckeys, xkeys, _z, decouple = table
+    n = len(sizes)
+    fidx, M, (qx, qy, qz), (a, b, d), cost = _table_residuals(table, values)
     # the winner of each factor: its first component of smallest cost
     starts = np.cumsum([0, *sizes[:-1]])
     is_min = cost == np.minimum.reduceat(cost, starts)[fidx]

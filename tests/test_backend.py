@@ -13,7 +13,16 @@ from gtsam.symbol_shorthand import L, X
 
 from bpda_slam.core.backend import Backend, BackendError
 from bpda_slam.core.config import BackendConfig
-from bpda_slam.core.factors import MixtureComponent, max_mixture_factor, semantic_components
+from bpda_slam.core.factors import (
+    DetectionFactor,
+    MixtureComponent,
+    component_constant,
+    detection_table,
+    max_mixture_factor,
+    mixture_costs,
+    semantic_components,
+    table_costs,
+)
 from bpda_slam.core.geometry import T_inv, T_planar, transform_points
 from bpda_slam.core.types import Odometry
 
@@ -698,3 +707,90 @@ def test_merge_landmark_moves_every_factor_to_the_survivor() -> None:
         backend.merge_landmark(9, 5)
     with pytest.raises(BackendError):
         backend.merge_landmark(5, 5)
+
+
+# ---------------------------------------------------------------------- final descent solve
+def _large_correction_backend(final_max_iterations: int = 50) -> Backend:
+    """Two landmarks fixed by the first pose; the second pose, under a very weak odometry
+    factor whose dead reckoning is off by 3.9 rad in heading, sees them with measurements
+    that disagree by about a metre (a large-residual problem). From the incremental
+    estimate, plain Gauss-Newton's first full step raises the cost."""
+    R = 0.1**2 * np.eye(3)
+    landmarks = {1: np.array([0.941, 5.248, 1.914]), 2: np.array([-0.526, 6.703, -0.529])}
+    z1 = {1: np.array([-5.086, -3.212, 1.086]), 2: np.array([-5.003, -5.193, 0.223])}
+    backend = Backend(final_max_iterations=final_max_iterations)
+    backend.add_pose(0, np.eye(4), None)
+    for i, (j, p) in enumerate(landmarks.items()):
+        backend.add_landmark(j, p)
+        backend.add_semantic_factor(0, i, p, R, [(j, 0.99)], 0.01, False)
+    backend.update()
+    delta = T_planar(2.173, 0.059, 1.621)
+    backend.add_pose(1, delta, Odometry(delta, 100.0 * np.eye(6)))
+    for i, (j, z) in enumerate(z1.items()):
+        backend.add_semantic_factor(1, i, z, R, [(j, 0.99)], 0.01, False)
+    backend.update()
+    return backend
+
+
+def test_final_solve_descends_where_gauss_newton_overshoots() -> None:
+    backend = _large_correction_backend()
+    start = gtsam.Values(backend._current_estimate())  # the incremental estimate
+    graph = backend.factor_graph()  # exact CustomFactors: an independent cost
+    gn = gtsam.GaussNewtonOptimizer(graph, start, gtsam.GaussNewtonParams())
+    gn.iterate()
+    assert graph.error(gn.values()) > graph.error(start)  # plain GN raises the cost here
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    params.setMaxIterations(500)
+    lm = gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize()
+
+    backend.finalize()
+    costs = np.asarray(backend.final_costs)
+    assert costs[0] == pytest.approx(graph.error(start), rel=1e-9)
+    assert np.all(np.diff(costs) <= 0.0)  # every kept step lowers the cost
+    final = backend._current_estimate()
+    assert costs[-1] == pytest.approx(graph.error(final), rel=1e-9)
+    assert costs[-1] == pytest.approx(graph.error(lm), abs=1e-6)  # the batch optimum
+    assert costs[-1] < 0.5 * costs[0]
+    for f in (0, 1):
+        np.testing.assert_allclose(backend.pose(f), lm.atPose3(X(f)).matrix(), atol=1e-4)
+    for j in (1, 2):
+        np.testing.assert_allclose(backend.landmark(j), lm.atPoint3(L(j)), atol=1e-4)
+
+
+def test_final_solve_keeps_gauss_newton_where_it_descends() -> None:
+    problem = square_problem()
+    backend = run_backend(problem, Backend())
+    costs = np.asarray(backend.final_costs)
+    assert len(costs) >= 2 and np.all(np.diff(costs) <= 0.0)
+    assert_matches(backend, batch_lm(problem), atol=1e-5)
+
+
+def test_table_costs_equal_brute_force_negative_log_likelihood() -> None:
+    rng = np.random.default_rng(3)
+    R = np.array([[0.04, 0.01, 0.0], [0.01, 0.09, 0.02], [0.0, 0.02, 0.05]])
+    values = gtsam.Values()
+    points = {j: rng.normal(0, 2, 3) for j in (1, 2, 3)}
+    for j, p in points.items():
+        values.insert(L(j), p)
+    poses = {t: T_planar(*rng.normal(0, 1, 2), rng.uniform(-3, 3)) for t in (0, 1)}
+    for t, T in poses.items():
+        values.insert(X(t), gtsam.Pose3(T))
+    factors, expected = [], []
+    for t, cands, null_w in [
+        (0, [(1, 0.7), (2, 0.2)], 0.1),
+        (1, [(3, 0.95)], 0.05),
+        (1, [(2, 0.5), (1, 0.3), (3, 0.1)], 0.3),
+    ]:
+        z = transform_points(T_inv(poses[t]), points[cands[0][0]]) + rng.normal(0, 0.5, 3)
+        comps = semantic_components(cands, R, null_w, 30.0, 0.01)
+        nll = mixture_costs(poses[t], points, z, comps)  # -log(w_k N(z; h, R_k)) per component
+        c = np.array([component_constant(w, Rk) for _, w, Rk in comps])
+        expected.append(nll.min() - c.min())
+        factors.append(DetectionFactor(t, z, R, cands, null_w, 30.0, False))
+    got = table_costs(detection_table(factors), values)
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
+    # and the same as GTSAM's error of the exact CustomFactor
+    for f, g in zip(factors, got, strict=True):
+        assert f.state.to_gtsam().error(values) == pytest.approx(g, rel=1e-12)
