@@ -603,10 +603,12 @@ class Backend:
         ``final_max_iterations`` (DESIGN.md §3); returns the iterations used. Pending changes
         are submitted first (not counted).
 
-        With python linearisation each iteration is a full Gauss-Newton step: every factor
-        linearised at the current estimate (each semantic factor choosing its winner there)
-        and the whole linear system solved (:meth:`_batch_iterations`); this converges to the
-        batch optimum (1e-7 in the tests) for one batch linearisation per iteration. The
+        With python linearisation each iteration linearises every factor at the current
+        estimate (each semantic factor choosing its winner there) and solves the whole linear
+        system (:meth:`_batch_iterations`): a Gauss-Newton step, kept only if it lowers the
+        total cost, else Levenberg-Marquardt damped until it does. The result never costs
+        more than the incremental estimate it starts from and is a local optimum of the final
+        graph (the batch optimum to 1e-7 in the tests) when the iterations converge. The
         result is what the estimates report; iSAM2 itself is rebuilt at it only if the
         back-end is used again (:meth:`_adopt_final`). An indeterminate system falls back to
         rebuilding iSAM2 at every iteration, which recovers (module docstring). With
