@@ -241,7 +241,9 @@ class CalibrationConfig(_Section):
     consistency (NIS) of the stated and the calibrated model."""
 
     mode: CalibrationMode = Field(
-        CalibrationMode.AUTO, description="auto: calibrate online; off: the stated covariances"
+        CalibrationMode.OFF,
+        description="auto: calibrate online; off (the default until auto holds on every "
+        "data set, docs/calibration.md): the stated covariances, with the NIS still reported",
     )
     min_pairs: int = Field(
         200,

@@ -164,7 +164,7 @@ def test_too_little_data_keeps_the_stated_model(planar: InMemoryDataset) -> None
     assert res.scales == NoiseScales()
     assert "stated covariances kept" in res.message and "only" in res.message
     # and through the estimator: the report says so and nothing was switched
-    cfg = apply_overrides(Config(), {"calibration.min_pairs": 10**6})
+    cfg = apply_overrides(Config(), {"calibration.mode": "auto", "calibration.min_pairs": 10**6})
     est = Estimator(cfg, planar.class_names, planar.sensor)
     for f in list(planar)[:60]:
         est.step(f)
@@ -288,7 +288,7 @@ def test_first_pass_hook_uses_the_model_from_frame_zero(
     office_scaled: tuple[InMemoryDataset, Estimator, dict],
 ) -> None:
     ds = office_scaled[0]
-    cfg = apply_overrides(Config(), {"calibration.first_pass": True})
+    cfg = apply_overrides(Config(), {"calibration.mode": "auto", "calibration.first_pass": True})
     assert cfg.calibration.mode is CalibrationMode.AUTO
     est = Estimator(cfg, ds.class_names, ds.sensor)
     summary = run_pipeline(ds, est)
@@ -306,7 +306,7 @@ def test_mode_off_from_a_set_string() -> None:
     assert apply_overrides(Config(), ["calibration.mode=off"]).calibration.mode is (
         CalibrationMode.OFF
     )
-    assert Config().calibration.mode is CalibrationMode.AUTO
+    assert Config().calibration.mode is CalibrationMode.OFF  # opt-in (docs/calibration.md)
 
 
 def test_a_detection_scale_below_one_is_applied_as_a_ratio() -> None:
