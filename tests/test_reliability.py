@@ -205,9 +205,10 @@ class _nothing:
         return None
 
 
-def test_a_stopped_run_is_cut_short_for_every_reader(tmp_path: Path) -> None:
-    ds = open_dataset("sim:office?frames=60")
-    path = tmp_path / "stopped.mcap"
+def stopped_run(spec: str, path: Path, frames: int) -> None:
+    """A logged run of ``spec`` stopped by the pipeline after ``frames`` frames (its writer
+    closed the file without the end record)."""
+    ds = open_dataset(spec)
     est = Estimator(build_config(), ds.class_names, ds.sensor)
     done: list[int] = []
 
@@ -219,7 +220,14 @@ def test_a_stopped_run_is_cut_short_for_every_reader(tmp_path: Path) -> None:
         def on_finish(self, summary: Any) -> None: ...
 
     with pytest.raises(PipelineCancelled):
-        run_pipeline(ds, est, [RunLogWriter(path), Count()], should_stop=lambda: len(done) >= 25)
+        run_pipeline(
+            ds, est, [RunLogWriter(path), Count()], should_stop=lambda: len(done) >= frames
+        )
+
+
+def test_a_stopped_run_is_cut_short_for_every_reader(tmp_path: Path) -> None:
+    path = tmp_path / "stopped.mcap"
+    stopped_run("sim:office?frames=60", path, 25)
     with open_log(path) as log:
         s = log.status
     assert s.state is FileState.CUT_SHORT and s.cut is Cut.INTERRUPTED
@@ -373,20 +381,8 @@ def test_the_viewer_says_a_killed_run_was_cut_short(tmp_path: Path) -> None:
     from bpda_slam.viewer.app import _pending_text
     from bpda_slam.viewer.model import LogRun
 
-    ds = open_dataset("sim:office?frames=40")
     path = tmp_path / "stopped.mcap"
-    est = Estimator(build_config(), ds.class_names, ds.sensor)
-    seen: list[int] = []
-
-    class Count:
-        def on_start(self, dataset: Any, config: Any) -> None: ...
-        def on_step(self, result: Any) -> None:
-            seen.append(result.frame)
-
-        def on_finish(self, summary: Any) -> None: ...
-
-    with pytest.raises(PipelineCancelled):
-        run_pipeline(ds, est, [RunLogWriter(path), Count()], should_stop=lambda: len(seen) >= 17)
+    stopped_run("sim:office?frames=40", path, 17)
     model = LogRun(path, background=False)
     try:
         assert model.finished and model.file_status is not None
