@@ -6,9 +6,12 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    from bpda_slam.core.types import Dataset
 
 app = typer.Typer(
     help="BPDA-GMM semantic SLAM: Bayesian growing-map data association, run logs and a "
@@ -345,6 +348,7 @@ def inspect_cmd(
             "ground_truth": ds.ground_truth_landmarks is not None,
             "truncated": ds.extra.get("truncated"),
             "status": ds.extra["status"].as_dict(),
+            "noise_calibration": _scenario_calibration(ds),
         }
         typer.echo(json.dumps(info, indent=None if as_json else 2))
         return
@@ -352,6 +356,31 @@ def inspect_cmd(
         typer.echo(json.dumps(summary, default=str))
         return
     _print_log_summary(path, summary)
+
+
+def _scenario_calibration(ds: Dataset) -> dict[str, object]:
+    """What the noise calibration (DESIGN.md §2.9) says about a scenario's stated
+    covariances, from its re-observation links and tracks alone (a run adds long pairs
+    through its associations, so its numbers can differ): the sentence, the scales and the
+    NIS of the stated and the calibrated model."""
+    from bpda_slam.core.config import Config, apply_overrides
+    from bpda_slam.core.estimator import Estimator
+
+    cfg = apply_overrides(Config(), {"calibration.mode": "auto", "calibration.first_pass": True})
+    res = Estimator(cfg, ds.class_names, ds.sensor).calibrate(iter(ds))
+    d = res.as_dict()
+    return {
+        k: d[k]
+        for k in (
+            "summary",
+            "rotation_scale",
+            "translation_scale",
+            "detection_scale",
+            "links",
+            "track_pairs",
+            "nis",
+        )
+    }
 
 
 def _print_log_summary(path: Path, s: dict) -> None:

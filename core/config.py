@@ -241,9 +241,9 @@ class CalibrationConfig(_Section):
     consistency (NIS) of the stated and the calibrated model."""
 
     mode: CalibrationMode = Field(
-        CalibrationMode.OFF,
-        description="auto: calibrate online; off (the default until auto holds on every "
-        "data set, docs/calibration.md): the stated covariances, with the NIS still reported",
+        CalibrationMode.AUTO,
+        description="auto: calibrate online; off: the stated covariances, with the NIS "
+        "still reported",
     )
     min_pairs: int = Field(
         200,
@@ -306,6 +306,33 @@ class CalibrationConfig(_Section):
         description="the odometry scale is fitted only when the odometry explains at least "
         "this share of the long re-observation pairs' spread (else the detections' noise "
         "hides it and the stated odometry covariance is kept)",
+    )
+    relative_gate: bool = Field(
+        True,
+        description="when the model in use applies a detection scale (at most "
+        "relative_gate_below) as a ratio on the odometry, the revisit gate adds the drift "
+        "since each landmark was last seen at the "
+        "odometry's fitted covariance (frontend.relative_pose_uncertainty with the ratio as "
+        "relative_pose_scale; DESIGN.md §2.9)",
+    )
+    relative_gate_below: float = Field(
+        0.1,
+        gt=0,
+        le=1,
+        description="the relative gate is turned on when the ratio applied (the fitted "
+        "detection scale) is at most this: the stated detection covariance is ten times or "
+        "more wider than the detections' frame-to-frame noise (docs/calibration.md)",
+    )
+    max_horizon_growth: float = Field(
+        4.0,
+        gt=1,
+        description="when the long re-observation pairs alone show a detection scale this "
+        "many times the short links' (the detections' error grows with the horizon, as an "
+        "object's centroid moves with the viewpoint), neither scale is measured and every "
+        "stated covariance is kept",
+    )
+    min_horizon_pairs: int = Field(
+        50, ge=1, description="long pairs needed for that test (fewer: not tested)"
     )
     max_frames: int = Field(30, ge=1, description="frames back in which a re-observation is sought")
     max_travel: float = Field(20.0, gt=0, description="m of odometry path back, likewise")

@@ -125,9 +125,15 @@ class Estimator:
         self._rng = np.random.default_rng(config.seed)
         self.loop_closures: list[dict[str, float | int]] = []
         self._lc_candidate: tuple[float, np.ndarray] | None = None  # (path, transform)
+        # frontend.relative_pose_uncertainty, or the calibrated relative gate (_switch)
+        self._relative_gate = bool(fe.relative_pose_uncertainty)
+        self._gate_scale = float(fe.relative_pose_scale)
+        self._steps: list[tuple[int, np.ndarray, np.ndarray | None]] | None = None
+        if config.calibration.mode is CalibrationMode.AUTO and config.calibration.relative_gate:
+            self._steps = []  # (frame, predicted pose, stated step covariance) for a rebuild
         self._odo_track = (
-            OdometryCovarianceTrack() if fe.relative_pose_uncertainty else None
-        )  # frontend.relative_pose_uncertainty
+            OdometryCovarianceTrack() if self._relative_gate or self._steps is not None else None
+        )
         self._T_gate: np.ndarray | None = None  # the predicted pose of the frame being gated
         # noise calibration (DESIGN.md §2.9; :meth:`_calibrate_online`)
         cal = config.calibration
@@ -174,8 +180,8 @@ class Estimator:
         lam = np.linalg.eigvalsh(Rw)[:, -1]
         radii = np.sqrt(self.d2_max * (m.max_covariance_eig + lam))
         covs = m.cov
-        if self._odo_track is not None and self._T_gate is not None:
-            covs, radii = self._relative_gate(zw, radii)
+        if self._relative_gate and self._T_gate is not None:
+            covs, radii = self._relative_gate_covs(zw, radii)
         cands = m.index.query_ball_many(zw, radii)
         return joint_gate_batch(
             zw,
@@ -190,7 +196,9 @@ class Estimator:
             self.confusion,
         )
 
-    def _relative_gate(self, zw: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _relative_gate_covs(
+        self, zw: np.ndarray, radii: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``frontend.relative_pose_uncertainty`` (:mod:`.relative_uncertainty`): the landmark
         covariances for the gate with ``J P_rel J^T`` added, ``P_rel`` the odometry's
         uncertainty since each landmark was last seen, and the query radii widened by the
@@ -222,6 +230,7 @@ class Estimator:
             )
         t0 = time.perf_counter()
         first = self._T_prev is None
+        stated_Q = frame.odometry.covariance
         frame = self._calibrate_online(frame)
         lc_changed, lc_removed = (set(), []) if first else self._revisit()
         T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
@@ -232,10 +241,11 @@ class Estimator:
         self._drift_now = (ct + dt, cr + dr)
         self._drift_at[frame.index] = self._drift_now
         if self._odo_track is not None:
-            scale = self.config.frontend.relative_pose_scale
-            Q = None if first else scale * frame.odometry.covariance
+            Q = None if first else self._gate_scale * frame.odometry.covariance
             self._odo_track.push(frame.index, T_pred, Q)
             self._T_gate = T_pred
+            if self._steps is not None:
+                self._steps.append((frame.index, T_pred, None if first else stated_Q))
 
         P_pred = None
         needs_P = getattr(self.strategy, "needs_pose_covariance", False)
@@ -333,6 +343,8 @@ class Estimator:
             odometry_z=cal.final_odometry_z if final else cal.odometry_z,
             min_odometry_share=cal.min_odometry_share,
             max_links=cal.max_links,
+            max_horizon_growth=cal.max_horizon_growth,
+            min_horizon_pairs=cal.min_horizon_pairs,
             frame=frame,
         )
 
@@ -354,6 +366,7 @@ class Estimator:
             switched = bool(res.calibrated and use.differs(self._scales, cal.switch_tolerance))
             if switched:
                 self._switch(self._scales.adopt(use, cal.switch_tolerance), frame.index)
+                self._use_relative_gate(res.scales, self._scales)
             self._last_fit = res
             self._fits.append({"frame": frame.index, "switched": switched, **res.as_dict()})
         return self._scaled(frame)
@@ -381,6 +394,29 @@ class Estimator:
             nd.__dict__["covariance"] = d.covariance * k
             dets.append(nd)
         return dataclasses.replace(frame, odometry=odo, detections=tuple(dets))
+
+    def _use_relative_gate(self, fitted: NoiseScales, use: NoiseScales) -> None:
+        """``calibration.relative_gate`` (DESIGN.md §2.9): when the model in use applies a
+        detection scale of at most ``relative_gate_below`` as a ratio on the odometry
+        (:meth:`NoiseScales.for_use`; docs/calibration.md says why that bound), the
+        odometry's covariance in use is expressed relative to the detections' stated one;
+        the revisit gate (:mod:`.relative_uncertainty`) then adds the drift since each
+        landmark was last seen at the odometry's *fitted* covariance (in metres and radians:
+        the in-use one times the ratio), rebuilt over every frame so far."""
+        if self._steps is None or self.config.frontend.relative_pose_uncertainty:
+            return
+        below = self.config.calibration.relative_gate_below
+        ratio = fitted.detection if use.detection == 1.0 and fitted.detection <= below else None
+        if ratio is None:
+            if self._relative_gate:  # a later fit no longer applies the ratio
+                self._relative_gate = False
+            return
+        self._relative_gate = True
+        self._gate_scale = ratio
+        track = OdometryCovarianceTrack()
+        for f, T, Q in self._steps:
+            track.push(f, T, None if Q is None else fitted.odometry_covariance(Q))
+        self._odo_track = track
 
     def _switch(self, scales: NoiseScales, frame: int | None, rebuild: bool = True) -> None:
         """Switch the model in use to ``scales`` (DESIGN.md §2.9): the back-end's factors are
@@ -429,7 +465,9 @@ class Estimator:
             last = f.index
         res = self._fit(collector, last, final=True)
         if res.calibrated:
-            self._switch(res.scales.for_use(self.config.calibration.lower_detections), None)
+            use = res.scales.for_use(self.config.calibration.lower_detections)
+            self._switch(use, None)
+            self._use_relative_gate(res.scales, use)
         self._online_calibration = False
         self._first_pass = res
         self._fits.append({"frame": None, "switched": res.calibrated, **res.as_dict()})

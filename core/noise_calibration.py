@@ -808,6 +808,27 @@ def _fit(
     return _BASE + M @ phi, se
 
 
+def _horizon_growth(
+    r: np.ndarray, A: np.ndarray, long: np.ndarray, radius: float, min_pairs: int
+) -> float:
+    """The detection scale that the long pairs alone show (``nan`` with fewer than
+    ``min_pairs`` of them): a fit of one odometry factor, ``kappa`` and the outliers to the
+    long pairs, wrong pairs uniform over a ball that holds 99% of their innovations (an
+    estimator's associations reach farther than the links' pairing ball). Detection errors
+    that are independent from frame to frame give the short links' ``kappa``; errors that
+    persist over a few frames and change with the viewpoint give a larger one."""
+    if int(np.count_nonzero(long)) < min_pairs:
+        return math.nan
+    rl = r[long]
+    AL = A[:, long].copy()
+    AL[4] = 0.0
+    reach = max(radius, float(np.quantile(np.linalg.norm(rl, axis=1), 0.99)))
+    log_u = -_log_ball(rl.shape[1], reach)
+    M = np.array([[1, 1, 0, 0, 0], [0, 0, 1, 0, 0], [0, 0, 0, 1, 0]], dtype=float).T
+    theta, _ = _fit(rl, AL, log_u, M, np.ones(len(rl)))
+    return float(math.exp(theta[2]))
+
+
 def _overlap_weights(span: np.ndarray, long: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """Weights (P,) of the pairs in the composite likelihood: 1 for a link; for a long pair,
     ``1 / (1 + (c - 1) rho)`` with ``c`` the mean number of long pairs that span each of its
@@ -866,6 +887,8 @@ def fit_scales(
     odometry_z: float = 1.0,
     min_odometry_share: float = 0.02,
     max_links: int = 2000,
+    max_horizon_growth: float = 4.0,
+    min_horizon_pairs: int = 50,
     frame: int | None = None,
 ) -> NoiseCalibration:
     """Step 3 (and 4) of the module docstring: the scale factors that make the stated model
@@ -884,7 +907,11 @@ def fit_scales(
     standard error above ``max_log_se``, one common factor on the whole odometry covariance.
     When the odometry explains less than ``min_odometry_share`` of the long pairs' innovation
     spread under both the stated and the fitted model, its stated covariance is kept.
-    ``kappa`` is kept at 1 when its standard error exceeds ``max_log_se``. At most
+    ``kappa`` is kept at 1 when its standard error exceeds ``max_log_se``. When the
+    detection scale that the long pairs alone show (:func:`_horizon_growth`, at least
+    ``min_horizon_pairs`` of them) exceeds ``max_horizon_growth`` times the short links', the
+    detections' error grows with the horizon (an object's centroid moves with the viewpoint),
+    neither scale is measured, and every stated covariance is kept. At most
     ``max_links`` links (evenly spaced) enter the fit, every long pair does."""
     n_links = int(np.count_nonzero(~terms.long)) if terms.links is None else int(terms.links)
     n_tracks = int(np.count_nonzero(terms.long))
@@ -915,6 +942,7 @@ def fit_scales(
     dim = len(axes)
     log_u = -_log_ball(dim, terms.radius)
     fixed: list[str] = []
+    growth = _horizon_growth(r, A, long, terms.radius, min_horizon_pairs)
     # a first fit gives each long pair's odometry share, hence its weight for the errors
     theta0, _ = _fit(r, A, log_u, _parameter_map("common"), np.ones(len(r)))
     w = _overlap_weights(span, long, _pair_shares(theta0, A))
@@ -952,6 +980,20 @@ def fit_scales(
         odometry = "stated"
     sr, st, kap_short = (float(v) for v in np.exp(theta[:3]))
     kap_extra = math.exp(theta[4]) if theta[4] > _BASE[4] + 1.0 else 0.0
+    if growth > max_horizon_growth * kap_short:
+        # the detections' error grows with the horizon: the short links cannot measure it,
+        # and over long pairs it is confounded with the odometry's drift, so neither scale
+        # is measured; the stated model is kept (its NIS is still reported)
+        theta[:3] = 0.0
+        theta[4] = _BASE[4]
+        sr = st = 1.0
+        fixed = ["rotation", "translation", "detection"]
+        odometry = "horizon"
+        reason = (
+            f"the detections' error grows with the horizon (x{growth / kap_short:.3g} from "
+            "short links to long pairs), so the re-observations cannot separate the "
+            "odometry's noise from the detections'"
+        )
     # the detections' covariance must cover the whole horizon over which a landmark is
     # associated: the short-term scale plus the long pairs' extra
     kap = kap_short + kap_extra if "detection" not in fixed else 1.0
@@ -978,12 +1020,18 @@ def fit_scales(
         "odometry_share": share,
         "detection_short_scale": kap_short,
         "detection_long_extra": kap_extra,
+        "detection_horizon_growth": growth / kap_short if math.isfinite(growth) else math.nan,
     }
     how = {
         "blocks": f"one factor per block (log standard errors {se[0]:.2g}, {se[1]:.2g})",
         "common": f"one factor on the whole covariance (log standard error {se[0]:.2g})",
     }
-    note = f"odometry: {how[odometry]}" if odometry != "stated" else f"odometry kept: {reason}"
+    if odometry == "horizon":
+        note = f"all kept: {reason}"
+    elif odometry == "stated":
+        note = f"odometry kept: {reason}"
+    else:
+        note = f"odometry: {how[odometry]}"
     return NoiseCalibration(
         True,
         scales,

@@ -306,7 +306,7 @@ def test_mode_off_from_a_set_string() -> None:
     assert apply_overrides(Config(), ["calibration.mode=off"]).calibration.mode is (
         CalibrationMode.OFF
     )
-    assert Config().calibration.mode is CalibrationMode.OFF  # opt-in (docs/calibration.md)
+    assert Config().calibration.mode is CalibrationMode.AUTO  # the default (docs/calibration.md)
 
 
 def test_a_detection_scale_below_one_is_applied_as_a_ratio() -> None:
@@ -316,3 +316,55 @@ def test_a_detection_scale_below_one_is_applied_as_a_ratio() -> None:
     assert (use.rotation, use.translation, use.detection) == (8.0, 12.0, 1.0)
     assert NoiseScales(2.0, 3.0, 0.25).for_use(lower_detections=True).detection == 0.25
     assert NoiseScales(2.0, 3.0, 4.0).for_use() == NoiseScales(2.0, 3.0, 4.0)
+
+
+def test_errors_that_grow_with_the_horizon_keep_the_stated_model(
+    planar: InMemoryDataset,
+) -> None:
+    """The re-observations of a planar office, with an extra error on every long pair only
+    (20 times the detections' covariance: a centroid that moves with the viewpoint, steady
+    from frame to frame): the links alone call the detections right, the long pairs show
+    the error growing with the horizon; neither scale is then measured, the stated model is
+    kept and the result says why. Without the extra error the usual fit stands."""
+    terms = collect(planar).terms()
+    plain = fit_scales(terms)
+    assert plain.nis["detection_horizon_growth"] < 2.0 and not plain.fixed
+    rng = np.random.default_rng(0)
+    r = terms.r.copy()
+    for p in np.flatnonzero(terms.long):
+        r[p] += rng.multivariate_normal(np.zeros(3), 20.0 * terms.A[p, 3])
+    res = fit_scales(dataclasses.replace(terms, r=r))
+    assert res.nis["detection_horizon_growth"] > 4.0
+    assert res.scales == NoiseScales() and set(res.fixed) == {
+        "rotation",
+        "translation",
+        "detection",
+    }
+    assert "grows with the horizon" in res.sentences()[0]
+
+
+def test_ratio_turns_on_the_relative_gate_at_the_fitted_odometry(
+    office: InMemoryDataset,
+) -> None:
+    """Detections stated 20x too wide (beyond ``relative_gate_below``): the model in use
+    keeps them and divides the odometry by the ratio, and the revisit gate then accumulates
+    the odometry at its fitted covariance (in-use x ratio); honest covariances, and
+    detections only 4x too wide, leave the gate off."""
+    ds = scaled(office, 1.0, 20.0)
+    est, _ = _run(ds, "auto", **{"calibration.min_pairs": 100})
+    switched = [f for f in est._fits if f["switched"]][-1]  # the fit whose model is in use
+    assert 0.03 <= switched["detection_scale"] <= 0.1  # 1/20, within the fit's error
+    assert est._scales.detection == 1.0 and est._relative_gate
+    assert est._gate_scale == pytest.approx(switched["detection_scale"])
+    # the track holds the fitted odometry covariance: its last step is in-use x ratio
+    by_frame = {f.index: f for f in ds}
+    last = len(ds) - 1
+    Q_fit = est._gate_scale * est._scales.odometry_covariance(by_frame[last].odometry.covariance)
+    C = est._odo_track.cumulative(np.array([last - 1, last]))
+    from bpda_slam.core.relative_uncertainty import adjoint
+
+    Ad = adjoint(est._steps[-1][1])
+    np.testing.assert_allclose(C[1] - C[0], Ad @ Q_fit @ Ad.T, rtol=1e-9, atol=1e-15)
+    for stated in (1.0, 4.0):
+        est_off, _ = _run(scaled(office, 1.0, stated), "auto", **{"calibration.min_pairs": 100})
+        assert not est_off._relative_gate
