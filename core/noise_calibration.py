@@ -209,6 +209,25 @@ class NoiseCalibration:
     nis: dict[str, float] = field(default_factory=dict)
     frame: int | None = None
 
+    def for_use(self, lower_detections: bool = False) -> NoiseScales:
+        """The factors the estimator applies (DESIGN.md §2.9): :meth:`NoiseScales.for_use`,
+        except where the odometry was not measured (both of its scales ``fixed``). A ratio
+        on an odometry the data did not measure says nothing about the balance of the two, so
+        a detection scale below 1 is then applied to the detections themselves, raised to
+        the scale the long pairs alone show (``nis["detection_horizon_growth"]`` times
+        ``nis["detection_short_scale"]``: a detection covariance must cover the error over a
+        landmark's life) and never above 1; without enough long pairs to show it the stated
+        detection covariance is kept."""
+        s = self.scales
+        odometry_fixed = "rotation" in self.fixed and "translation" in self.fixed
+        if lower_detections or s.detection >= 1.0 or not odometry_fixed:
+            return s.for_use(lower_detections)
+        long_scale = self.nis.get("detection_horizon_growth", math.nan) * self.nis.get(
+            "detection_short_scale", math.nan
+        )
+        k = min(1.0, max(s.detection, long_scale)) if math.isfinite(long_scale) else 1.0
+        return NoiseScales(s.rotation, s.translation, k)
+
     def sentences(self) -> list[str]:
         """Plain sentences: how wrong the stated covariances are, or why they were kept."""
         if not self.calibrated:

@@ -14,6 +14,7 @@ from bpda_slam.core.config import CalibrationMode, Config, apply_overrides
 from bpda_slam.core.estimator import Estimator
 from bpda_slam.core.metrics import evaluate_run
 from bpda_slam.core.noise_calibration import (
+    NoiseCalibration,
     NoiseScales,
     ReobservationCollector,
     fit_scales,
@@ -318,6 +319,27 @@ def test_a_detection_scale_below_one_is_applied_as_a_ratio() -> None:
     assert NoiseScales(2.0, 3.0, 4.0).for_use() == NoiseScales(2.0, 3.0, 4.0)
 
 
+def test_without_a_measured_odometry_wide_detections_are_lowered_to_the_long_pairs() -> None:
+    """A ratio on an odometry the data did not measure says nothing about the balance, so
+    detections found 4 times too wide are lowered themselves, to the scale the long pairs
+    show and never above the stated one; with no long-pair scale they are kept."""
+    nis = {"detection_short_scale": 0.25, "detection_horizon_growth": 1.2}
+
+    def result(
+        scales: NoiseScales, fixed: tuple[str, ...], nis: dict[str, float]
+    ) -> NoiseCalibration:
+        return NoiseCalibration(True, scales, "", fixed=fixed, nis=nis)
+
+    kept = ("rotation", "translation")
+    use = result(NoiseScales(1.0, 1.0, 0.26), kept, nis).for_use()
+    assert use == NoiseScales(1.0, 1.0, pytest.approx(0.3))
+    assert result(NoiseScales(1.0, 1.0, 0.26), kept, {}).for_use() == NoiseScales(1.0, 1.0, 1.0)
+    grown = {"detection_short_scale": 0.25, "detection_horizon_growth": 3.9}
+    assert result(NoiseScales(1.0, 1.0, 0.26), kept, grown).for_use().detection == 0.975
+    # a measured odometry: the ratio rule (the detections keep their stated covariance)
+    assert result(NoiseScales(2.0, 2.0, 0.25), (), nis).for_use() == NoiseScales(8.0, 8.0, 1.0)
+
+
 def test_errors_that_grow_with_the_horizon_keep_the_stated_model(
     planar: InMemoryDataset,
 ) -> None:
@@ -346,11 +368,12 @@ def test_errors_that_grow_with_the_horizon_keep_the_stated_model(
 def test_ratio_turns_on_the_relative_gate_at_the_fitted_odometry(
     office: InMemoryDataset,
 ) -> None:
-    """Detections stated 20x too wide (beyond ``relative_gate_below``): the model in use
-    keeps them and divides the odometry by the ratio, and the revisit gate then accumulates
+    """Detections stated 20x too wide (beyond ``relative_gate_below``) and an odometry
+    stated 20x too small, so that the data measure it: the model in use keeps the
+    detections and divides the odometry by the ratio, and the revisit gate then accumulates
     the odometry at its fitted covariance (in-use x ratio); honest covariances, and
     detections only 4x too wide, leave the gate off."""
-    ds = scaled(office, 1.0, 20.0)
+    ds = scaled(office, 0.05, 20.0)
     est, _ = _run(ds, "auto", **{"calibration.min_pairs": 100})
     switched = [f for f in est._fits if f["switched"]][-1]  # the fit whose model is in use
     assert 0.03 <= switched["detection_scale"] <= 0.1  # 1/20, within the fit's error
