@@ -143,7 +143,6 @@ class Estimator:
         self._next_fit = cal.min_pairs  # links that trigger the next fit
         self._last_fit: NoiseCalibration | None = None
         self._fits: list[dict[str, object]] = []
-        self._odometry_measured = False  # a model in use whose odometry the data measured
         self._switch_frame: int | None = None
         self._first_pass: NoiseCalibration | None = None
         self._final_fit: NoiseCalibration | None = None
@@ -364,27 +363,13 @@ class Estimator:
                 self._next_fit + 1, math.ceil(cal.refit_growth * self._collector.num_links)
             )
             use = res.for_use(cal.lower_detections)
-            switched = self._adoptable(res) and use.differs(self._scales, cal.switch_tolerance)
+            switched = bool(res.calibrated and use.differs(self._scales, cal.switch_tolerance))
             if switched:
                 self._switch(self._scales.adopt(use, cal.switch_tolerance), frame.index)
                 self._use_relative_gate(res.scales, self._scales)
             self._last_fit = res
             self._fits.append({"frame": frame.index, "switched": switched, **res.as_dict()})
         return self._scaled(frame)
-
-    def _adoptable(self, res: NoiseCalibration) -> bool:
-        """May the estimator switch to ``res`` (DESIGN.md §2.9)? A calibrated fit may, except
-        one that did not measure the odometry once a model whose odometry the data measured
-        is in use: less evidence does not overturn more (near the threshold of
-        ``min_odometry_share`` fits alternate between the two, and each switch re-weights
-        the whole graph). Records when the model adopted measures the odometry."""
-        if not res.calibrated:
-            return False
-        measured = not ("rotation" in res.fixed and "translation" in res.fixed)
-        if self._odometry_measured and not measured:
-            return False
-        self._odometry_measured = self._odometry_measured or measured
-        return True
 
     def _scaled(self, frame: Frame) -> Frame:
         """``frame`` with the covariances of the model in use (the stated ones scaled by
@@ -1060,7 +1045,7 @@ class Estimator:
             res = self._fit(self._collector, self.frames[-1], final=True)
             cal = self.config.calibration
             use = res.for_use(cal.lower_detections)
-            switched = self._adoptable(res) and use.differs(self._scales, cal.switch_tolerance)
+            switched = bool(res.calibrated and use.differs(self._scales, cal.switch_tolerance))
             if switched:
                 new = self._scales.adopt(use, cal.switch_tolerance)
                 self._switch(new, self.frames[-1], rebuild=False)

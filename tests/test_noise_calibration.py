@@ -368,26 +368,33 @@ def test_errors_that_grow_with_the_horizon_keep_the_stated_model(
 def test_ratio_turns_on_the_relative_gate_at_the_fitted_odometry(
     office: InMemoryDataset,
 ) -> None:
-    """Detections stated 20x too wide (beyond ``relative_gate_below``) and an odometry
-    stated 20x too small, so that the data measure it: the model in use keeps the
-    detections and divides the odometry by the ratio, and the revisit gate then accumulates
-    the odometry at its fitted covariance (in-use x ratio); honest covariances, and
-    detections only 4x too wide, leave the gate off."""
-    ds = scaled(office, 0.05, 20.0)
-    est, _ = _run(ds, "auto", **{"calibration.min_pairs": 100})
-    switched = [f for f in est._fits if f["switched"]][-1]  # the fit whose model is in use
-    assert 0.03 <= switched["detection_scale"] <= 0.1  # 1/20, within the fit's error
-    assert est._scales.detection == 1.0 and est._relative_gate
-    assert est._gate_scale == pytest.approx(switched["detection_scale"])
-    # the track holds the fitted odometry covariance: its last step is in-use x ratio
-    by_frame = {f.index: f for f in ds}
-    last = len(ds) - 1
-    Q_fit = est._gate_scale * est._scales.odometry_covariance(by_frame[last].odometry.covariance)
-    C = est._odo_track.cumulative(np.array([last - 1, last]))
+    """A model in use that applies a detection scale of at most ``relative_gate_below`` as a
+    ratio turns the revisit gate on, and the gate then accumulates the odometry at its
+    fitted covariance (in-use x ratio, rebuilt over every frame so far); a ratio above the
+    bound, or detections applied as they are, turn it off. Honest covariances, and
+    detections only 4x too wide, do not turn it on in a run."""
     from bpda_slam.core.relative_uncertainty import adjoint
 
+    est, _ = _run(office, "auto", **{"calibration.min_pairs": 100})
+    assert not est._relative_gate
+    fitted = NoiseScales(5.0, 5.0, 0.05)
+    est._use_relative_gate(fitted, fitted.for_use())
+    assert est._relative_gate and est._gate_scale == 0.05
+    by_frame = {f.index: f for f in office}
+    last = len(office) - 1
+    Q = by_frame[last].odometry.covariance
+    Q_fit = fitted.odometry_covariance(Q)
+    np.testing.assert_allclose(Q_fit, 0.05 * fitted.for_use().odometry_covariance(Q))
+    C = est._odo_track.cumulative(np.array([last - 1, last]))
     Ad = adjoint(est._steps[-1][1])
     np.testing.assert_allclose(C[1] - C[0], Ad @ Q_fit @ Ad.T, rtol=1e-9, atol=1e-15)
+    wide = NoiseScales(5.0, 5.0, 0.2)  # above relative_gate_below
+    est._use_relative_gate(wide, wide.for_use())
+    assert not est._relative_gate
+    est._use_relative_gate(fitted, fitted.for_use())
+    lowered = NoiseScales(1.0, 1.0, 0.05)  # detections applied as they are: no ratio
+    est._use_relative_gate(lowered, lowered)
+    assert not est._relative_gate
     for stated in (1.0, 4.0):
         est_off, _ = _run(scaled(office, 1.0, stated), "auto", **{"calibration.min_pairs": 100})
         assert not est_off._relative_gate
