@@ -444,8 +444,14 @@ def bench_cmd(
     --seeds is given (defaults of the custom comparison: four simulated data sets, every
     strategy, seeds 1-3). An interrupted suite resumes from OUT/journal.jsonl.
     """
-    from bpda_slam.app.bench import ALL_STRATEGIES, DEFAULT_DATASETS, BenchError, run_suite
-    from bpda_slam.app.bench_suites import custom_suite, make_suite
+    from bpda_slam.app.bench import (
+        ALL_STRATEGIES,
+        DEFAULT_DATASETS,
+        BenchError,
+        custom_suite,
+        make_suite,
+        run_suite,
+    )
 
     custom_flags = any(x is not None for x in (datasets, strategies, seeds))
     name = suite or ("custom" if custom_flags else "quick")
@@ -483,7 +489,7 @@ def bench_viewer_cmd(
 ) -> None:
     """Time the viewer on LOG: first frame after `bpda-slam view` in headless Chromium,
     server-side scrub, re-run after a toggle (docs/viewer.md, "Performance")."""
-    from bpda_slam.app.bench_viewer import (
+    from bpda_slam.app.bench.viewer import (
         BenchViewerError,
         format_result,
         run_viewer_bench,

@@ -1,4 +1,4 @@
-"""Benchmark suites (app/bench*.py): tiny suites through the real code, the aggregation against
+"""Benchmark suites (app/bench/): tiny suites through the real code, the aggregation against
 hand-computed values, resuming from the journal, Dask against local execution, and the scaling
 measurement."""
 
@@ -11,27 +11,24 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from bpda_slam.app import bench_report as report
 from bpda_slam.app.bench import (
+    BenchError,
     RunResult,
     RunSpec,
+    Suite,
     TaskKind,
     aggregate_cells,
+    analysis,
     binned_profile,
     execute,
+    quick_suite,
     read_journal,
     render_table,
     run_all,
     run_suite,
 )
-from bpda_slam.app.bench_scaling import associate_frame, measure_association_scaling
-from bpda_slam.app.bench_suites import (
-    BenchError,
-    Suite,
-    ablation_variants,
-    normalize_overrides,
-    quick_suite,
-)
+from bpda_slam.app.bench.scaling import associate_frame, measure_association_scaling
+from bpda_slam.app.bench.suites import ablation_variants, normalize_overrides
 from bpda_slam.app.cli import app
 from bpda_slam.core.config import Config
 from bpda_slam.core.estimator import Estimator
@@ -111,14 +108,14 @@ def test_recommended_defaults_and_alpha_band_by_hand() -> None:
         }
     }
     grid = [("frontend.alpha", (0.1, 1.0, 10.0, 100.0))]
-    (rec,) = report.recommended_defaults(sens, grid)
+    (rec,) = analysis.recommended_defaults(sens, grid)
     # mean F1: 0.91, 0.96, 0.96, 0.75 -> 1 and 10 tie; ATE 0.1 < 0.2 -> 1
     assert rec["recommended"] == 1.0 and rec["tied_values"] == [1.0, 10.0]
     assert rec["mean_f1"] == pytest.approx(0.96) and rec["current_default"] == 1.0
-    band = report.f1_band(sens["frontend.alpha"]["a"])
+    band = analysis.f1_band(sens["frontend.alpha"]["a"])
     assert (band["best_value"], band["low"], band["high"]) == (10.0, 1.0, 10.0)
     assert not band["open_low"] and not band["open_high"]
-    band_b = report.f1_band(sens["frontend.alpha"]["b"])
+    band_b = analysis.f1_band(sens["frontend.alpha"]["b"])
     assert (band_b["best_value"], band_b["low"], band_b["high"]) == (1.0, 1.0, 10.0)
 
 

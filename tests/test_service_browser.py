@@ -14,7 +14,7 @@ from typing import Any
 import httpx
 import pytest
 
-from bpda_slam.app.bench_viewer import CHROMIUM_FLAGS
+from bpda_slam.app.bench.viewer import CHROMIUM_FLAGS
 from bpda_slam.app.service_testing import ServiceProcess
 
 ROOT = Path(__file__).resolve().parents[1]

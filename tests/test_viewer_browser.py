@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bpda_slam.app.bench_viewer import CHROMIUM_FLAGS, VIEWPORT
+from bpda_slam.app.bench.viewer import CHROMIUM_FLAGS, VIEWPORT
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"

@@ -1,14 +1,14 @@
-"""Benchmarks: independent runs of the estimator, executed locally or on a Dask cluster, and
-aggregated into mean and standard deviation per group (docs/benchmarks.md).
+"""Benchmark runs: what one unit of work is, how it executes, and how a suite's units run
+locally or on a Dask cluster (docs/benchmarks.md).
 
-A suite (``bpda_slam.app.bench_suites``) is a list of :class:`RunSpec`. Each spec is one unit of
-work: a run of one strategy on one data set and seed with configuration overrides, or one of the
-measurement tasks of the scaling section (``bpda_slam.app.bench_scaling``). Specs are executed
-by :func:`run_all` in this process, in ``jobs`` local worker processes, or on an existing Dask
-distributed cluster (``scheduler``); every finished spec is appended to a JSON-lines journal so
-that an interrupted suite resumes where it stopped. :func:`aggregate_cells` and
-:func:`render_table` make the Markdown tables (the best value per column in bold, the oracle
-excluded); ``bpda_slam.app.bench_report`` writes the report, ``results.json`` and the plots.
+A suite (:mod:`bpda_slam.app.bench.suites`) is a list of :class:`RunSpec`. Each spec is one
+unit of work: a run of one strategy on one data set and seed with configuration overrides, or
+one of the measurement tasks of the scaling section (:mod:`bpda_slam.app.bench.scaling`). Specs
+are executed by :func:`run_all` in this process, in ``jobs`` local worker processes, or on an
+existing Dask distributed cluster (``scheduler``); every finished spec is appended to a
+JSON-lines journal so that an interrupted suite resumes where it stopped.
+:mod:`bpda_slam.app.bench.tables` aggregates the results into tables and
+:mod:`bpda_slam.app.bench.report` writes the report.
 """
 
 from __future__ import annotations
@@ -17,16 +17,11 @@ import enum
 import itertools
 import json
 import math
-import os
-import platform
-import statistics
-import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -34,22 +29,14 @@ import numpy as np
 
 from bpda_slam.core.config import Strategy
 
+from .scaling import measure_association_scaling, measure_log_overhead
+
 
 class BenchError(ValueError):
     """A suite that cannot be planned or executed (unknown suite, bad flag combination)."""
 
 
 #: (metric key, column header, which value is best) of every comparison/ablation table.
-TABLE_METRICS: list[tuple[str, str, Callable[[Iterable[float]], float]]] = [
-    ("ate_rmse", "ATE (m)", min),
-    ("ate_rmse_aligned", "ATE al. (m)", min),
-    ("landmark_f1", "F1", max),
-    ("duplicate_landmarks", "dupl.", min),
-    ("association_accuracy", "assoc. acc.", max),
-    ("ari", "ARI", max),
-    ("frames_per_s", "frames/s", max),
-]
-
 DEFAULT_DATASETS = ("sim:office", "sim:aliased", "sim:noisy-classifier", "sim:clutter")
 ALL_STRATEGIES = tuple(s.value for s in Strategy)
 ORACLE = Strategy.ORACLE.value
@@ -206,15 +193,11 @@ def execute(spec: RunSpec) -> RunResult:
     t0 = time.perf_counter()
     try:
         if spec.kind is TaskKind.SCALING:
-            from bpda_slam.app.bench_scaling import measure_association_scaling
-
             metrics = measure_association_scaling(
                 strategy=spec.strategy, seed=spec.seed, **dict(spec.params)
             )
             return RunResult(spec, metrics, None, time.perf_counter() - t0)
         if spec.kind is TaskKind.LOG_OVERHEAD:
-            from bpda_slam.app.bench_scaling import measure_log_overhead
-
             metrics = measure_log_overhead(
                 spec.dataset, spec.strategy, spec.seed, **dict(spec.params)
             )
@@ -440,260 +423,3 @@ class RichProgress:
         if self._progress is not None:
             self._progress.stop()
             self._progress = None
-
-
-# ------------------------------------------------------------------------------ aggregation
-def _stats(vals: Sequence[float]) -> tuple[float | None, float | None]:
-    """Mean and sample standard deviation (n - 1; 0 for a single value)."""
-    if not vals:
-        return None, None
-    return statistics.fmean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0
-
-
-def aggregate_cells(
-    cells: Iterable[tuple[str, str, RunResult]],
-    metrics: Sequence[str] = tuple(m for m, _, _ in TABLE_METRICS),
-) -> dict[tuple[str, str], dict[str, Any]]:
-    """Mean and standard deviation of every metric per (group, label); ``cells`` are
-    ``(group, label, result)`` (group: the data set; label: the table row). A metric that is
-    ``None`` or not finite in a run is left out of that run's contribution."""
-    groups: dict[tuple[str, str], list[RunResult]] = {}
-    for g, label, r in cells:
-        groups.setdefault((g, label), []).append(r)
-    out: dict[tuple[str, str], dict[str, Any]] = {}
-    for key, rs in groups.items():
-        ok = [r for r in rs if r.ok]
-        row: dict[str, Any] = {
-            "runs": len(rs),
-            "ok": len(ok),
-            "errors": [r.error for r in rs if r.error and not r.timed_out],
-            "timed_out": sum(r.timed_out for r in rs),
-            "seeds": sorted({r.spec.seed for r in rs}),
-        }
-        for m in metrics:
-            vals = [
-                float(r.metrics[m])
-                for r in ok
-                if isinstance(r.metrics.get(m), int | float) and math.isfinite(r.metrics[m])
-            ]
-            row[m], row[m + "_std"] = _stats(vals)
-        out[key] = row
-    return out
-
-
-def aggregate(results: Sequence[RunResult]) -> dict[tuple[str, str], dict[str, Any]]:
-    """:func:`aggregate_cells` grouped by (data set, label or strategy)."""
-    return aggregate_cells((r.spec.dataset, r.spec.label or r.spec.strategy, r) for r in results)
-
-
-def best_values(
-    rows: Sequence[tuple[str, dict[str, Any]]], exclude: Iterable[str] = (ORACLE,)
-) -> dict[str, float]:
-    """The best mean per metric over the rows whose label is not in ``exclude``."""
-    skip = set(exclude)
-    best: dict[str, float] = {}
-    for m, _, pick in TABLE_METRICS:
-        vals = [r[m] for s, r in rows if s not in skip and r.get(m) is not None]
-        if vals:
-            best[m] = pick(vals)
-    return best
-
-
-def is_best(m: str, v: float, best: float) -> bool:
-    """Whether ``v`` equals the best value of metric ``m`` at the precision the tables show
-    (differences too small to print are ties)."""
-    return _fmt(m, v) == _fmt(m, best)
-
-
-def _fmt(m: str, v: float) -> str:
-    if m == "frames_per_s":
-        return f"{v:.0f}" if abs(v) >= 10 else f"{v:.1f}"
-    if m == "duplicate_landmarks":
-        return f"{v:.2f}"
-    return f"{v:.3f}"
-
-
-def render_table(
-    agg: dict[tuple[str, str], dict[str, Any]],
-    exclude_from_best: Iterable[str] = (ORACLE,),
-    caption: str = "",
-    row_header: str = "strategy",
-) -> str:
-    """A Markdown table per group (data set) of ``agg``; the best value per column over the
-    rows not in ``exclude_from_best`` is bold (every row sharing it). ``caption`` goes under
-    each table (the command, seeds, machine and date)."""
-    exclude = tuple(exclude_from_best)
-    lines: list[str] = []
-    for d in dict.fromkeys(g for g, _ in agg):
-        rows = [(s, agg[(g, s)]) for g, s in agg if g == d]
-        best = best_values(rows, exclude)
-        lines.append(f"**{d}**\n")
-        lines.append(f"| {row_header} | " + " | ".join(h for _, h, _ in TABLE_METRICS) + " |")
-        lines.append("|---|" + "---|" * len(TABLE_METRICS))
-        for s, r in rows:
-            cells = []
-            for m, _, _ in TABLE_METRICS:
-                v = r.get(m)
-                if v is None:
-                    cells.append("n/a")
-                    continue
-                txt = f"{_fmt(m, v)} ± {_fmt(m, r[m + '_std'])}"
-                if s not in exclude and m in best and is_best(m, v, best[m]):
-                    txt = f"**{txt}**"
-                cells.append(txt)
-            notes = []
-            if r["errors"]:
-                notes.append(f"{len(r['errors'])} failed")
-            if r["timed_out"]:
-                notes.append(f"{r['timed_out']} timed out")
-            note = f" ({', '.join(notes)})" if notes else ""
-            lines.append(f"| {s}{note} | " + " | ".join(cells) + " |")
-        if caption:
-            lines.append("")
-            lines.append(caption)
-        lines.append("")
-    return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------------- context
-def cpu_model() -> str:
-    """The CPU model name (``/proc/cpuinfo`` on Linux, ``platform.processor()`` otherwise)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def load_average() -> str:
-    """The 1, 5 and 15 minute load averages, or an empty string where there are none."""
-    if not hasattr(os, "getloadavg"):
-        return ""
-    return "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
-
-
-def machine_line(load: str | None = None) -> str:
-    """CPU model, cores, Python and OS of this machine, and ``load`` (the load average when the
-    suite started; now when not given)."""
-    load = load_average() if load is None else load
-    return (
-        f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-        f"{platform.system()} {platform.release()}"
-        + (f", load average at start {load}" if load else "")
-    )
-
-
-def git_revision() -> str:
-    """The checkout's commit (with ``+dirty`` when the tree has changes), or ``unknown``."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        rev = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return rev + ("+dirty" if dirty else "")
-
-
-def now_utc() -> str:
-    return datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
-
-
-def command_line() -> str:
-    """The command that is running, as the user would type it."""
-    argv = sys.argv[1:] if sys.argv else []
-    return "bpda-slam " + " ".join(argv) if argv else "bpda-slam bench"
-
-
-# ------------------------------------------------------------------------------ entry point
-def run_suite(
-    suite: Any,
-    out: Path,
-    jobs: int = 1,
-    scheduler: str | None = None,
-    progress: bool = True,
-    command: str | None = None,
-) -> Path:
-    """Execute every run of ``suite`` (a :class:`bpda_slam.app.bench_suites.Suite`) and write
-    ``out/report.md``, ``out/results.json`` and the plots; ``out/journal.jsonl`` makes an
-    interrupted suite resume. ``out/invocations.json`` lists every invocation (date, revision,
-    load, wall time, runs executed): the report states the date, revision and load of the one
-    that started the suite and the wall time of all of them. Returns the report's path."""
-    from .bench_report import make_context, write_report
-
-    if jobs < 1:
-        raise BenchError(f"--jobs must be at least 1, got {jobs}")
-    out.mkdir(parents=True, exist_ok=True)
-    specs = suite.specs()
-    journal = out / "journal.jsonl"
-    wanted = set(specs)
-    resumed = (
-        len({r.spec for r in read_journal(journal) if r.final and r.spec in wanted})
-        if journal.exists()
-        else 0
-    )
-    history_path = out / "invocations.json"
-    history: list[dict[str, Any]] = []
-    if journal.exists() and history_path.exists():
-        try:
-            history = list(json.loads(history_path.read_text(encoding="utf-8")))
-        except (json.JSONDecodeError, TypeError):
-            history = []
-    executor = (
-        f"Dask distributed scheduler {scheduler}"
-        if scheduler
-        else f"{jobs} local worker process{'es' if jobs > 1 else ''}"
-    )
-    this = {
-        "date": now_utc(),
-        "revision": git_revision(),
-        "load": load_average(),
-        "command": command or command_line(),
-        "executor": executor,
-    }
-    t0 = time.perf_counter()
-    with RichProgress(f"bench {suite.name}", enabled=progress) as bar:
-        results = run_all(specs, jobs, bar, journal=journal, scheduler=scheduler)
-    this["wall_s"] = time.perf_counter() - t0
-    this["executed"] = len(specs) - resumed
-    history.append(this)
-    history_path.write_text(json.dumps(history, indent=1), encoding="utf-8")
-    first = history[0]  # the date, revision and load of the invocation that started the suite
-    summary = executor
-    if len(history) > 1:
-        summary += (
-            f"; {len(history)} invocations since {first['date']} executed "
-            + " + ".join(str(h.get("executed", "?")) for h in history)
-            + " runs"
-        )
-    wall = sum(float(h.get("wall_s", 0.0)) for h in history)
-    ctx = make_context(first["command"], summary, first["load"], first["revision"], first["date"])
-    return write_report(out, suite, results, ctx, wall)
-
-
-def main_comparison(
-    out: Path,
-    datasets: Sequence[str],
-    strategies: Sequence[str],
-    seeds: Sequence[int],
-    jobs: int,
-    scheduler: str | None = None,
-) -> Path:
-    """The comparison table of DESIGN.md §4 strategies on the given data sets and seeds (the
-    ``custom`` suite; also what docs/results.md is made from)."""
-    from .bench_suites import custom_suite
-
-    return run_suite(custom_suite(datasets, strategies, seeds), out, jobs, scheduler)

@@ -2,54 +2,52 @@
 
 Everything here is computed from the results of a suite; no number is written by hand. Each
 table carries a caption with the command, the seeds, the machine and the date. Conclusions are
-generated from the same aggregates (which strategy is best per column, where ``bpda-gmm`` is
-not, what each ablation changes, the recommended defaults).
+generated from the same aggregates (:mod:`bpda_slam.app.bench.analysis`).
+
+:func:`run_suite` is the entry point: it executes a suite's runs
+(:mod:`bpda_slam.app.bench.runner`) and writes its report.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import statistics
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bpda_slam.core.config import Strategy
-
-from .bench import (
-    ORACLE,
-    TABLE_METRICS,
+from .analysis import (
+    ATE_TIE,
+    ATE_TIE_ABS,
+    F1_BAND,
+    F1_TIE,
+    ablation,
+    ablation_deltas,
+    alpha_ranges,
+    backend_profiles,
+    comparison,
+    comparison_findings,
+    mean_over_datasets,
+    recommended_defaults,
+    sensitivity,
+    time_ratios,
+)
+from .plots import plot_association_scaling, plot_backend, plot_sensitivity
+from .provenance import command_line, git_revision, load_average, machine_line, now_utc
+from .runner import (
+    BenchError,
+    RichProgress,
     RunResult,
     RunSpec,
-    _fmt,
-    aggregate_cells,
-    best_values,
-    git_revision,
-    is_best,
     json_default,
-    machine_line,
-    now_utc,
-    render_table,
+    read_journal,
     result_json,
+    run_all,
 )
-from .bench_suites import Suite, default_value, log_range
-
-BPDA = Strategy.BPDA_GMM.value
-SENS_METRICS = (
-    ("landmark_f1", "F1"),
-    ("duplicate_landmarks", "duplicates"),
-    ("ate_rmse", "ATE (m)"),
-)
-#: F1 values closer than this to the best are a tie, broken by the lower ATE.
-F1_TIE = 0.002
-#: Mean ATEs within this fraction (or ATE_TIE_ABS metres) of the lowest are a tie, broken by
-#: closeness to the current default.
-ATE_TIE = 0.02
-ATE_TIE_ABS = 0.001
-#: The alpha range reported is where F1 stays within this of its best (issue #7).
-F1_BAND = 0.02
+from .suites import Suite, custom_suite, default_value
+from .tables import render_table
 
 
 @dataclass(frozen=True)
@@ -89,340 +87,6 @@ def _by_spec(results: Sequence[RunResult]) -> dict[RunSpec, RunResult]:
 
 def _seeds(cells: Sequence[tuple[Any, ...]]) -> list[int]:
     return sorted({c[-1].seed for c in cells})
-
-
-# ------------------------------------------------------------------------------ comparison
-def comparison(suite: Suite, res: dict[RunSpec, RunResult]) -> dict[tuple[str, str], dict]:
-    cells = [(d, s, res[spec]) for d, s, spec in suite.comparison_cells() if spec in res]
-    return aggregate_cells(cells)
-
-
-def comparison_findings(agg: dict[tuple[str, str], dict]) -> list[str]:
-    """Plain statements: per data set, the best non-oracle strategy of each column and every
-    column where ``bpda-gmm`` is not the best."""
-    lines: list[str] = []
-    datasets = list(dict.fromkeys(d for d, _ in agg))
-    wins: dict[str, int] = {}
-    counted: dict[str, int] = {}
-    for d in datasets:
-        rows = [(s, agg[(dd, s)]) for dd, s in agg if dd == d]
-        best = best_values(rows)
-        mine = agg.get((d, BPDA))
-        lost = []
-        for m, head, _ in TABLE_METRICS:
-            if m not in best:
-                continue
-            leaders = [
-                s
-                for s, r in rows
-                if s != ORACLE and r.get(m) is not None and is_best(m, r[m], best[m])
-            ]
-            if mine is None or mine.get(m) is None:
-                continue
-            counted[m] = counted.get(m, 0) + 1
-            if BPDA in leaders:
-                wins[m] = wins.get(m, 0) + 1
-            else:
-                lost.append(
-                    f"{head} ({'/'.join(leaders)} {_fmt(m, best[m])} vs {_fmt(m, mine[m])})"
-                )
-        if mine is None:
-            continue
-        if lost:
-            lines.append(f"- **{d}**: bpda-gmm is not the best non-oracle on " + "; ".join(lost))
-        else:
-            lines.append(f"- **{d}**: bpda-gmm is the best non-oracle strategy on every column.")
-    if counted:
-        summary = ", ".join(
-            f"{head} {wins.get(m, 0)}/{counted[m]}" for m, head, _ in TABLE_METRICS if m in counted
-        )
-        lines.insert(0, f"- Data sets where bpda-gmm is best (ties count) per column: {summary}.")
-    return lines
-
-
-def time_ratios(suite: Suite, res: dict[RunSpec, RunResult]) -> dict[str, dict[str, Any]]:
-    """Per data set: total run time of bpda-gmm over oracle's, per seed, on the same data in
-    the same suite run (mean and std over seeds)."""
-    out: dict[str, dict[str, Any]] = {}
-    by: dict[tuple[str, str, int], RunResult] = {}
-    for d, s, spec in suite.comparison_cells():
-        if spec in res and res[spec].ok:
-            by[(d, s, spec.seed)] = res[spec]
-    for d in suite.comparison:
-        ratios, t_b, t_o = [], [], []
-        for seed in suite.seeds:
-            b, o = by.get((d, BPDA, seed)), by.get((d, ORACLE, seed))
-            if b is None or o is None:
-                continue
-            rb, ro = b.metrics.get("runtime_s"), o.metrics.get("runtime_s")
-            if rb and ro:
-                ratios.append(rb / ro)
-                t_b.append(rb)
-                t_o.append(ro)
-        if ratios:
-            out[d] = {
-                "ratio": statistics.fmean(ratios),
-                "ratio_std": statistics.stdev(ratios) if len(ratios) > 1 else 0.0,
-                "bpda_gmm_s": statistics.fmean(t_b),
-                "oracle_s": statistics.fmean(t_o),
-                "seeds": len(ratios),
-            }
-    return out
-
-
-def backend_profiles(
-    suite: Suite, res: dict[RunSpec, RunResult]
-) -> dict[str, dict[str, dict[str, list[float]]]]:
-    """Per data set and strategy (bpda-gmm, oracle): the binned per-frame timings of the
-    first seed's run."""
-    out: dict[str, dict[str, dict[str, list[float]]]] = {}
-    for d, s, spec in suite.comparison_cells():
-        if s not in (BPDA, ORACLE) or spec.seed != suite.seeds[0]:
-            continue
-        r = res.get(spec)
-        if r is not None and r.ok and r.profile:
-            out.setdefault(d, {})[s] = r.profile
-    return out
-
-
-# -------------------------------------------------------------------------------- ablation
-def ablation(suite: Suite, res: dict[RunSpec, RunResult]) -> dict[tuple[str, str], dict]:
-    cells = [(d, v, res[spec]) for d, v, spec in suite.ablation_cells() if spec in res]
-    return aggregate_cells(cells)
-
-
-def ablation_deltas(agg: dict[tuple[str, str], dict]) -> list[dict[str, Any]]:
-    """Per variant: its mean minus the full method's, averaged over the data sets where both
-    ran (F1, duplicates, ATE, association accuracy)."""
-    full = next((v for _, v in agg if v.startswith("full")), None)
-    if full is None:
-        return []
-    keys = ("landmark_f1", "duplicate_landmarks", "ate_rmse", "association_accuracy")
-    out = []
-    for v in dict.fromkeys(v for _, v in agg):
-        if v == full:
-            continue
-        row: dict[str, Any] = {"variant": v}
-        for m in keys:
-            diffs = [
-                agg[(d, v)][m] - agg[(d, full)][m]
-                for d, vv in agg
-                if vv == v
-                and (d, full) in agg
-                and agg[(d, v)].get(m) is not None
-                and agg[(d, full)].get(m) is not None
-            ]
-            row[m] = statistics.fmean(diffs) if diffs else None
-            row[m + "_datasets"] = len(diffs)
-        out.append(row)
-    return out
-
-
-# ----------------------------------------------------------------------------- sensitivity
-def sensitivity(
-    suite: Suite, res: dict[RunSpec, RunResult]
-) -> dict[str, dict[str, list[dict[str, Any]]]]:
-    """``{key: {data set: [row per value]}}``; each row has ``value`` and the mean/std of the
-    table metrics over seeds."""
-    out: dict[str, dict[str, list[dict[str, Any]]]] = {}
-    for key, values in suite.grid:
-        cells = [
-            (d, repr(v), res[spec])
-            for k, v, d, spec in suite.sensitivity_cells()
-            if k == key and spec in res
-        ]
-        agg = aggregate_cells(cells)
-        per: dict[str, list[dict[str, Any]]] = {}
-        for d in suite.sensitivity:
-            rows = []
-            for v in values:
-                row = agg.get((d, repr(v)))
-                if row is not None:
-                    rows.append({"value": v, **row})
-            if rows:
-                per[d] = rows
-        out[key] = per
-    return out
-
-
-def _mean_over_datasets(per: dict[str, list[dict]], value: float, m: str) -> float | None:
-    vals = []
-    for rows in per.values():
-        row = next((r for r in rows if r["value"] == value), None)
-        if row is None or row.get(m) is None:
-            return None
-        vals.append(row[m])
-    return statistics.fmean(vals) if vals else None
-
-
-def recommended_defaults(
-    sens: dict[str, dict[str, list[dict]]], grid: Sequence[tuple[str, Sequence[float]]]
-) -> list[dict[str, Any]]:
-    """Per parameter: the value with the highest F1 averaged over the data sets (each data
-    set's mean over seeds). Values within ``F1_TIE`` of it tie and the lowest mean ATE among
-    them wins; mean ATEs within ``ATE_TIE`` (relative) or ``ATE_TIE_ABS`` (metres) of the
-    lowest tie again, and then the
-    value closest to the current default (log distance) wins, so that noise never moves a
-    default."""
-    out = []
-    for key, values in grid:
-        per = sens.get(key) or {}
-        if not per:
-            continue
-        scored = []
-        for v in values:
-            f1 = _mean_over_datasets(per, v, "landmark_f1")
-            ate = _mean_over_datasets(per, v, "ate_rmse")
-            if f1 is not None:
-                scored.append((v, f1, ate))
-        if not scored:
-            continue
-        best_f1 = max(f1 for _, f1, _ in scored)
-        current = default_value(key)
-        tied = [t for t in scored if t[1] >= best_f1 - F1_TIE]
-        finalists = tied
-        ates = [t[2] for t in tied if t[2] is not None]
-        if ates:  # mean ATEs within ATE_TIE of the lowest tie again
-            floor = min(ates) + max(ATE_TIE * min(ates), ATE_TIE_ABS)
-            finalists = [t for t in tied if t[2] is not None and t[2] <= floor]
-
-        def distance(t: tuple[float, float, float | None], cur: float = current) -> float:
-            v = t[0]
-            return abs(math.log(v / cur)) if v > 0 and cur > 0 else abs(v - cur)
-
-        v, f1, ate = min(finalists, key=distance)
-        at_default = next((t for t in scored if t[0] == current), None)
-        out.append(
-            {
-                "key": key,
-                "current_default": current,
-                "recommended": v,
-                "mean_f1": f1,
-                "mean_ate": ate,
-                "default_mean_f1": None if at_default is None else at_default[1],
-                "default_mean_ate": None if at_default is None else at_default[2],
-                "datasets": sorted(per),
-                "tied_values": [t[0] for t in tied],
-            }
-        )
-    return out
-
-
-def f1_band(rows: Sequence[dict[str, Any]], band: float = F1_BAND) -> dict[str, Any] | None:
-    """The contiguous range of grid values around the best F1 where F1 stays within ``band``
-    of it; ``open_low``/``open_high`` say the range reaches the end of the grid."""
-    pts = [(r["value"], r["landmark_f1"]) for r in rows if r.get("landmark_f1") is not None]
-    if not pts:
-        return None
-    pts.sort()
-    k = max(range(len(pts)), key=lambda i: pts[i][1])
-    best = pts[k][1]
-    lo = hi = k
-    while lo > 0 and pts[lo - 1][1] >= best - band:
-        lo -= 1
-    while hi < len(pts) - 1 and pts[hi + 1][1] >= best - band:
-        hi += 1
-    inside = [v for v, f in pts if f >= best - band]
-    return {
-        "best_value": pts[k][0],
-        "best_f1": best,
-        "low": pts[lo][0],
-        "high": pts[hi][0],
-        "open_low": lo == 0,
-        "open_high": hi == len(pts) - 1,
-        "contiguous": len(inside) == hi - lo + 1,
-    }
-
-
-def alpha_ranges(sens: dict[str, dict[str, list[dict]]]) -> dict[str, Any]:
-    per = sens.get("frontend.alpha") or {}
-    out: dict[str, Any] = {d: f1_band(rows) for d, rows in per.items()}
-    if per:
-        values = sorted({r["value"] for rows in per.values() for r in rows})
-        mean_rows = [
-            {"value": v, "landmark_f1": _mean_over_datasets(per, v, "landmark_f1")} for v in values
-        ]
-        out["mean over data sets"] = f1_band(mean_rows)
-    return out
-
-
-# ---------------------------------------------------------------------------------- plots
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_sensitivity(key: str, per: dict[str, list[dict]], path: Path) -> None:
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(SENS_METRICS), figsize=(4.2 * len(SENS_METRICS), 3.4))
-    values = sorted({r["value"] for rows in per.values() for r in rows})
-    logx = log_range(values)
-    current = default_value(key)
-    for ax, (m, head) in zip(axes, SENS_METRICS, strict=True):
-        for d, rows in per.items():
-            xs = [r["value"] for r in rows if r.get(m) is not None]
-            ys = [r[m] for r in rows if r.get(m) is not None]
-            es = [r[m + "_std"] for r in rows if r.get(m) is not None]
-            if xs:
-                ax.errorbar(xs, ys, yerr=es, marker="o", ms=3, capsize=2, label=d)
-        if logx:
-            ax.set_xscale("log")
-        ax.axvline(current, color="0.6", ls=":", lw=1)
-        ax.set_xlabel(key)
-        ax.set_title(head)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"sensitivity to {key} (dotted: current default; mean ± std over seeds)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_association_scaling(sc: dict[str, Any], path: Path) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(5.5, 4))
-    n = sc["landmarks"]
-    for state, style in (("steady", "-"), ("pending", "--")):
-        for q, marker in (("p50", "o"), ("p95", "s"), ("p95_cpu", "^")):
-            label = f"{q.replace('_cpu', ' CPU')}, index {state}"
-            ax.plot(n, sc[f"{state}_{q}_ms"], style, marker=marker, label=label)
-    ax.axhline(1.0, color="r", lw=0.8, ls=":", label="1 ms")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("landmarks in the map")
-    ax.set_ylabel("association time per detection (ms)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_backend(profiles: dict[str, dict[str, dict[str, list[float]]]], path: Path) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for d, by in profiles.items():
-        line = None
-        for s, style in ((BPDA, "-"), (ORACLE, ":")):
-            p = by.get(s)
-            if not p:
-                continue
-            kw = {"color": line.get_color()} if line is not None else {}
-            (h,) = ax.plot(p["frame"], p["backend_ms"], style, label=f"{d} {s}", **kw)
-            line = line or h
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("trajectory length (frames)")
-    ax.set_ylabel("back-end time per frame (ms, bin mean)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 # ---------------------------------------------------------------------------------- report
@@ -598,8 +262,8 @@ def _sensitivity_md(
                     if row is None or row.get("landmark_f1") is None
                     else f"{row['landmark_f1']:.3f} ± {row['landmark_f1_std']:.3f}"
                 )
-            mf1 = _mean_over_datasets(per, v, "landmark_f1")
-            mate = _mean_over_datasets(per, v, "ate_rmse")
+            mf1 = mean_over_datasets(per, v, "landmark_f1")
+            mate = mean_over_datasets(per, v, "ate_rmse")
             mark = " (default)" if v == default_value(key) else ""
             md.append(f"| {v:g}{mark} | " + " | ".join(cells) + f" | {_num(mf1)} | {_num(mate)} |")
         md += ["", ctx.caption(suite.sensitivity_seeds), ""]
@@ -681,7 +345,7 @@ def _scaling_md(
             "(the world grows with the map, so a gate holds as many landmarks as in the "
             f"simulated worlds), {m['frames']} frames of detections at random poses per size, "
             f"associated by `{m['strategy']}` through the estimator's front-end "
-            "(`app/bench_scaling.py` explains the set-up). Per-detection time = the frame's "
+            "(`app/bench/scaling.py` explains the set-up). Per-detection time = the frame's "
             "association time / its detections; p50 and p95 over frames (wall clock, and 'CPU': "
             "this process's CPU time, which leaves out time other processes hold the CPU). "
             "'steady': the spatial "
@@ -809,3 +473,80 @@ def _ends(p: dict[str, list[float]]) -> tuple[float | None, float | None]:
         return sum(w * v for w, v in xs) / sum(w for w, _ in xs)
 
     return wmean(first), wmean(last)
+
+
+# ------------------------------------------------------------------------------ entry point
+def run_suite(
+    suite: Suite,
+    out: Path,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    progress: bool = True,
+    command: str | None = None,
+) -> Path:
+    """Execute every run of ``suite`` (a :class:`~bpda_slam.app.bench.suites.Suite`) and write
+    ``out/report.md``, ``out/results.json`` and the plots; ``out/journal.jsonl`` makes an
+    interrupted suite resume. ``out/invocations.json`` lists every invocation (date, revision,
+    load, wall time, runs executed): the report states the date, revision and load of the one
+    that started the suite and the wall time of all of them. Returns the report's path."""
+    if jobs < 1:
+        raise BenchError(f"--jobs must be at least 1, got {jobs}")
+    out.mkdir(parents=True, exist_ok=True)
+    specs = suite.specs()
+    journal = out / "journal.jsonl"
+    wanted = set(specs)
+    resumed = (
+        len({r.spec for r in read_journal(journal) if r.final and r.spec in wanted})
+        if journal.exists()
+        else 0
+    )
+    history_path = out / "invocations.json"
+    history: list[dict[str, Any]] = []
+    if journal.exists() and history_path.exists():
+        try:
+            history = list(json.loads(history_path.read_text(encoding="utf-8")))
+        except (json.JSONDecodeError, TypeError):
+            history = []
+    executor = (
+        f"Dask distributed scheduler {scheduler}"
+        if scheduler
+        else f"{jobs} local worker process{'es' if jobs > 1 else ''}"
+    )
+    this = {
+        "date": now_utc(),
+        "revision": git_revision(),
+        "load": load_average(),
+        "command": command or command_line(),
+        "executor": executor,
+    }
+    t0 = time.perf_counter()
+    with RichProgress(f"bench {suite.name}", enabled=progress) as bar:
+        results = run_all(specs, jobs, bar, journal=journal, scheduler=scheduler)
+    this["wall_s"] = time.perf_counter() - t0
+    this["executed"] = len(specs) - resumed
+    history.append(this)
+    history_path.write_text(json.dumps(history, indent=1), encoding="utf-8")
+    first = history[0]  # the date, revision and load of the invocation that started the suite
+    summary = executor
+    if len(history) > 1:
+        summary += (
+            f"; {len(history)} invocations since {first['date']} executed "
+            + " + ".join(str(h.get("executed", "?")) for h in history)
+            + " runs"
+        )
+    wall = sum(float(h.get("wall_s", 0.0)) for h in history)
+    ctx = make_context(first["command"], summary, first["load"], first["revision"], first["date"])
+    return write_report(out, suite, results, ctx, wall)
+
+
+def main_comparison(
+    out: Path,
+    datasets: Sequence[str],
+    strategies: Sequence[str],
+    seeds: Sequence[int],
+    jobs: int,
+    scheduler: str | None = None,
+) -> Path:
+    """The comparison table of DESIGN.md §4 strategies on the given data sets and seeds (the
+    ``custom`` suite; also what docs/results.md is made from)."""
+    return run_suite(custom_suite(datasets, strategies, seeds), out, jobs, scheduler)

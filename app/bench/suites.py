@@ -25,7 +25,7 @@ import numpy as np
 
 from bpda_slam.core.config import Config, ConfigError, Strategy, apply_overrides
 
-from .bench import ALL_STRATEGIES, BenchError, RunSpec, TaskKind
+from .runner import ALL_STRATEGIES, BenchError, RunSpec, TaskKind
 
 SUITES = ("quick", "full", "custom")
 
