@@ -53,7 +53,7 @@ def sources(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """One valid 150-frame run log and one 40-frame scenario, with what a right answer about
     them holds (computed here, from the files, by the library)."""
     from bpda_slam.app.run import build_config, run
-    from bpda_slam.app.service_logs import dumps, frame_dict
+    from bpda_slam.app.service.logs import dumps, frame_dict
     from bpda_slam.datasets.registry import open_dataset
     from bpda_slam.datasets.runlog import open_log
     from bpda_slam.datasets.scenario import write_scenario
@@ -255,7 +255,7 @@ def test_a_log_still_being_written_is_not_cached_as_final(tmp_path: Path) -> Non
     (incomplete, frames growing) and keeps none of it; once the log is finished, it is
     listed complete and cached."""
     from bpda_slam.app.run import build_config, run
-    from bpda_slam.app.service_logs import LogStore
+    from bpda_slam.app.service.logs import LogStore
 
     store = LogStore(tmp_path, 1 << 20)
     frames = 300

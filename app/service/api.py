@@ -10,36 +10,31 @@ Everything is under ``/api`` and documented by the generated OpenAPI (``/openapi
 - ``POST /api/runs``, ``GET /api/runs``, ``GET /api/runs/{id}``, ``DELETE /api/runs/{id}``;
 - ``GET /api/viewer``.
 
-The pieces are library objects of their own: :class:`~bpda_slam.app.service_logs.LogStore`
-(the logs directory), :class:`~bpda_slam.app.service_runs.RunManager` (worker processes) and
-:class:`~bpda_slam.app.service_viewer.ViewerManager` (the viewer process); this module only
-maps HTTP onto them. Errors are ``{"detail": "<what is wrong>"}`` with a 4xx status (pydantic's
-422 list for a malformed body).
+The pieces are library objects of their own: :class:`~bpda_slam.app.service.logs.LogStore`
+(the logs directory), :class:`~bpda_slam.app.service.runs.RunManager` (worker processes) and
+:class:`~bpda_slam.app.service.viewer.ViewerManager` (the viewer process); this module only
+maps HTTP onto them (bodies in :mod:`.models`, settings in :mod:`.settings`, connection
+limits in :mod:`.protocol`). Errors are ``{"detail": "<what is wrong>"}`` with a 4xx status
+(pydantic's 422 list for a malformed body).
 """
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import math
 import os
 import threading
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator, Mapping
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Final, Literal
+from typing import Annotated, Any, Final
 
-import h11
 from fastapi import APIRouter, FastAPI, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
-from uvicorn.protocols.http.h11_impl import H11Protocol
 
-from .service_logs import (
+from .logs import (
     NAME_RULE,
     InvalidLogName,
     InvalidUpload,
@@ -48,283 +43,29 @@ from .service_logs import (
     UploadTooLarge,
     validate_name,
 )
-from .service_runs import RunFinished, RunManager, RunNotFound, recover_stale_runs
-from .service_viewer import ViewerManager, ViewerStartError
+from .models import (
+    AssociationPage,
+    DatasetOut,
+    FrameStateOut,
+    Health,
+    LogDetail,
+    LogInfo,
+    RunRequest,
+    RunStatus,
+    ViewerStatus,
+)
+from .protocol import GuardedH11Protocol, guarded_protocol
+from .runs import RunFinished, RunManager, RunNotFound, recover_stale_runs
+from .settings import DEFAULT_MAX_UPLOAD_MB, ConnectionLimits, ServiceSettings
+from .viewer import ViewerManager, ViewerStartError
 
 STATIC: Final = Path(__file__).resolve().parent / "static"
-DEFAULT_MAX_UPLOAD_MB: Final = 512.0
 MULTIPART_SLACK: Final = 64 * 1024
 """Bytes of multipart framing allowed beyond the upload limit."""
 MAX_PAGE: Final = 1000
 CLOSE: Final = {"Connection": "close"}
 """Headers of an answer given before the request body was read to its end: the connection is
 closed after it (see :class:`GuardedH11Protocol`)."""
-ENV_PREFIX: Final = "BPDA_SLAM_"
-
-
-class SettingsError(ValueError):
-    """A service setting (a connection limit from the environment, ...) is not valid."""
-
-
-@dataclass(frozen=True)
-class ConnectionLimits:
-    """How long the server waits for a client, per connection (``docs/service.md``, "Limits
-    and timeouts"). Every duration is in seconds; each field can be set from the environment
-    of ``bpda-slam serve`` as ``BPDA_SLAM_<FIELD NAME IN CAPITALS>``."""
-
-    keep_alive_s: float = 5.0
-    """An idle keep-alive connection (between requests) is closed after this."""
-    header_timeout_s: float = 10.0
-    """The request line and headers must have arrived this long after the connection opened
-    (or after the previous answer on it); else 408 and the connection is closed."""
-    body_grace_s: float = 10.0
-    """The request body may start this late ..."""
-    body_min_bytes_per_s: float = 64 * 1024.0
-    """... and must then arrive at this average rate at least: a body of ``n`` bytes has
-    ``body_grace_s + n / body_min_bytes_per_s`` in all; a slower one is answered 408 (while
-    no answer has started) and its connection is closed."""
-    linger_s: float = 2.0
-    """After an answer given before the body was read to its end (413, 408, a refused
-    name), the rest of the body is read and dropped for at most this long before the
-    connection is closed, so that a client still sending reads the answer instead of a
-    reset connection."""
-    linger_bytes: int = 64 * 1024 * 1024
-    """... and at most this many bytes of it."""
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise SettingsError(f"connection limit {f.name} must be > 0, got {value!r}")
-
-    @classmethod
-    def from_env(cls, environ: Mapping[str, str] | None = None) -> ConnectionLimits:
-        """The defaults, with every ``BPDA_SLAM_<FIELD>`` set in ``environ`` (default: the
-        process's environment) taken instead."""
-        env = os.environ if environ is None else environ
-        limits = cls()
-        changes: dict[str, Any] = {}
-        for f in fields(cls):
-            key = ENV_PREFIX + f.name.upper()
-            if key in env:
-                try:
-                    value = float(env[key])
-                except ValueError:
-                    raise SettingsError(f"{key}={env[key]!r} is not a number") from None
-                changes[f.name] = int(value) if f.type in ("int", int) else value
-        return replace(limits, **changes)
-
-
-@dataclass(frozen=True)
-class ServiceSettings:
-    """What ``bpda-slam serve`` is started with."""
-
-    logs_dir: Path
-    host: str = "127.0.0.1"
-    port: int = 8000
-    viewer_port: int = 8080
-    viewer_host: str | None = None
-    """``None``: the API's host."""
-    max_runs: int = 1
-    max_upload_bytes: int = int(DEFAULT_MAX_UPLOAD_MB * 1024 * 1024)
-    open_latest: bool = True
-    """Show the newest run log in the viewer when the server starts."""
-    limits: ConnectionLimits = field(default_factory=ConnectionLimits)
-
-
-# ----------------------------------------------------------------------------- API models
-
-
-class _Out(BaseModel):
-    model_config = ConfigDict(extra="ignore")
-
-
-class ViewerStatus(_Out):
-    running: bool
-    log: str | None = Field(description="the log shown")
-    port: int | None = Field(description="port the viewer serves on")
-    requested_port: int
-    url: str | None = Field(None, description="the viewer's address as seen by this request")
-
-
-class Health(_Out):
-    status: Literal["ok"]
-    version: str
-    logs: int = Field(description="logs in the logs directory")
-    runs: dict[str, int] = Field(description="runs by state")
-    max_runs: int
-    viewer: ViewerStatus
-    frame_cache: dict[str, int] = Field(description="encoded frames kept, bytes, hits, misses")
-
-
-class DatasetOut(_Out):
-    name: str
-    description: str
-    has_ground_truth: bool
-
-
-class LogInfo(_Out):
-    name: str = Field(description="the file name, e.g. office.mcap")
-    kind: Literal["runlog", "scenario", "invalid"]
-    strategy: str | None
-    dataset: str | None
-    frames: int | None = Field(description="complete frames")
-    complete: bool | None = Field(
-        description="false: the file is cut short or damaged (the run did not finish, or the "
-        "file ends early); `status` says where and why"
-    )
-    status: dict[str, Any] | None = Field(
-        default=None,
-        description="complete, cut short or damaged: state, frames, last_frame, "
-        "expected_frames, reason, offset, size, headline (docs/formats.md)",
-    )
-    metrics: dict[str, Any] | None = Field(description="DESIGN.md §5 metrics of the run")
-    size: int = Field(description="bytes")
-    created: str = Field(description="ISO 8601")
-    error: str | None = Field(description="why an invalid file is not readable")
-
-
-class LogDetail(LogInfo):
-    summary: dict[str, Any] | None = Field(
-        description="what `bpda-slam inspect` shows: counts, classes, bytes per channel, ..."
-    )
-    config: dict[str, Any] | None = Field(description="the run's resolved configuration")
-
-
-class CandidateOut(_Out):
-    landmark: int | None = Field(description="null: the 'new landmark' hypothesis")
-    d2: float | None
-    prior: float
-    log_geometric: float
-    log_semantic: float
-    posterior: float
-    tempered_posterior: float
-
-
-class AssociationOut(_Out):
-    frame: int
-    index: int
-    decision: Literal["existing", "new", "rejected", "skipped"]
-    landmark: int | None
-    candidates: list[CandidateOut]
-    entropy: float | None
-    ambiguous: bool
-    tempered: bool
-    alpha_t: float | None
-    position_world: list[float]
-    gt_landmark: int | None
-    has_gt: bool
-
-
-class AssociationPage(_Out):
-    log: str
-    ambiguous: bool
-    total: int = Field(description="records in all (ambiguous ones only with ambiguous=true)")
-    offset: int
-    limit: int
-    items: list[AssociationOut]
-
-
-class LandmarkOut(_Out):
-    id: int
-    position: list[float] = Field(description="mean (3,), world frame, m")
-    covariance: list[float] = Field(description="3x3, row-major (9,)")
-    class_probs: list[float]
-    count: float
-    status: Literal["tentative", "confirmed", "discarded"]
-    created_frame: int
-    last_seen_frame: int
-
-
-class DetectionOut(_Out):
-    index: int = Field(description="position in the frame's /detections list")
-    position: list[float] = Field(description="(3,), body frame, m")
-    covariance: list[float] = Field(description="3x3, row-major (9,)")
-    class_probs: list[float]
-    score: float | None
-    gt_landmark: int | None
-
-
-class PoseOut(_Out):
-    frame: int
-    translation: list[float]
-    rotation: list[float] = Field(description="[qx, qy, qz, qw]")
-
-
-class FrameStateOut(_Out):
-    log: str
-    frame: int
-    num_frames: int
-    stamp: float
-    T_world_body: list[list[float]] = Field(description="4x4, as estimated online at this frame")
-    T_world_body_gt: list[list[float]] | None
-    trajectory: list[PoseOut] | None = Field(
-        None, description="every pose up to this frame as believed then (trajectory=true)"
-    )
-    landmarks: list[LandmarkOut]
-    landmarks_removed: list[int]
-    detections: list[DetectionOut]
-    associations: list[AssociationOut]
-    timings: dict[str, float | None]
-
-
-class RunRequest(BaseModel):
-    """``POST /api/runs``: what to run."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
-            "examples": [
-                {
-                    "dataset": "sim:office?frames=150",
-                    "strategy": "bpda-gmm",
-                    "overrides": {"tempering.enabled": False},
-                }
-            ]
-        },
-    )
-
-    dataset: str = Field(
-        min_length=1,
-        max_length=512,
-        description="a data set spec (GET /api/datasets, e.g. sim:office?frames=150) or the "
-        "name of a log or scenario in the logs directory (its inputs are replayed)",
-    )
-    strategy: str = Field(
-        "bpda-gmm", description="bpda-gmm | oracle | nn | jcbb | pda-fixed | maxmix-fixed"
-    )
-    overrides: dict[str, Any] = Field(
-        default_factory=dict,
-        description="configuration overrides by dotted key, as `--set` (core/config.py)",
-    )
-
-
-class Progress(_Out):
-    done: int
-    total: int | None
-    fraction: float
-
-
-class RunStatus(_Out):
-    id: str
-    state: Literal["queued", "running", "done", "failed", "cancelled"]
-    dataset: str
-    strategy: str
-    overrides: dict[str, Any]
-    log: str = Field(description="the log the run writes (listed once the run is done)")
-    log_available: bool
-    cancel_requested: bool = False
-    progress: Progress
-    metrics: dict[str, Any] | None
-    error: str | None
-    warnings: list[str] = Field(
-        default_factory=list,
-        description="about the input, e.g. a scenario cut short: where and why (the run uses "
-        "its frames up to the cut)",
-    )
-    created: str
-    started: str | None
-    finished: str | None
 
 
 # ----------------------------------------------------------------------------- the service
@@ -464,214 +205,6 @@ class _LimitedBody:
         else:
             self.ended = True
         return message
-
-
-# ----------------------------------------------------------------------------- connections
-
-_TIMEOUT_BODY: Final = b"the request did not arrive in time\n"
-_TIMEOUT_RESPONSE: Final = (
-    b"HTTP/1.1 408 Request Timeout\r\ncontent-type: text/plain; charset=utf-8\r\n"
-    b"connection: close\r\ncontent-length: %d\r\n\r\n%s" % (len(_TIMEOUT_BODY), _TIMEOUT_BODY)
-)
-_MIN_CHECK_S: Final = 0.1
-"""The body-rate check runs at most this often on one connection."""
-
-
-class _LingeringTransport:
-    """The connection's transport as uvicorn's protocol sees it: :meth:`close` while the
-    request body is still arriving half-closes instead (the answer is sent, then FIN) and
-    lets :class:`GuardedH11Protocol` drop what still arrives, for a bounded time, before
-    the socket is closed. Closing a socket with unread data makes the kernel reset the
-    connection, which can destroy the answer before the client reads it."""
-
-    def __init__(self, transport: asyncio.Transport, protocol: GuardedH11Protocol) -> None:
-        self._transport = transport
-        self._protocol = protocol
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._transport, name)
-
-    def close(self) -> None:
-        if self._protocol.lingering or self._transport.is_closing():
-            return
-        if self._protocol.body_unread() and self._transport.can_write_eof():
-            self._protocol.start_lingering()
-        else:
-            self._transport.close()
-
-    def is_closing(self) -> bool:
-        return self._protocol.lingering or self._transport.is_closing()
-
-
-class GuardedH11Protocol(H11Protocol):
-    """uvicorn's h11 protocol with the deadlines of :class:`ConnectionLimits` on each
-    connection: headers within ``header_timeout_s``, the body at ``body_min_bytes_per_s``
-    after ``body_grace_s``, and a lingering close after an early answer.
-
-    The deadlines live here, at the connection, and not around the application's ASGI
-    ``receive``: a client that never completes its headers never reaches the application,
-    and a body the application does not read (an early 413) must be timed all the same.
-    The time the server itself stops reading (uvicorn's flow control while the application
-    is busy) is not counted against the client. ``limits`` is set on a subclass by
-    :func:`guarded_protocol`."""
-
-    limits: ClassVar[ConnectionLimits] = ConnectionLimits()
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.lingering = False
-        self._header_timer: asyncio.TimerHandle | None = None
-        self._body_timer: asyncio.TimerHandle | None = None
-        self._linger_timer: asyncio.TimerHandle | None = None
-        self._body_start = 0.0
-        self._body_bytes = 0
-        self._body_paused_s = 0.0
-        self._body_checked = 0.0
-        self._dropped = 0
-
-    # -- uvicorn's hooks ---------------------------------------------------------------------
-
-    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-        super().connection_made(transport)
-        self.transport = _LingeringTransport(transport, self)  # type: ignore[assignment]
-        self._arm_header_timer()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._cancel_timers()
-        super().connection_lost(exc)
-
-    def data_received(self, data: bytes) -> None:
-        if self.lingering:  # the answer is out: drop the rest of the body
-            self._dropped += len(data)
-            if self._dropped > self.limits.linger_bytes:
-                self._close_now()
-            return
-        if self._body_timer is not None:
-            self._body_bytes += len(data)
-        super().data_received(data)
-
-    def handle_events(self) -> None:
-        super().handle_events()
-        self._follow_request_state()
-
-    def on_response_complete(self) -> None:
-        super().on_response_complete()
-        if not self.transport.is_closing():
-            self._follow_request_state()
-
-    # -- the deadlines -------------------------------------------------------------------------
-
-    def body_unread(self) -> bool:
-        """Whether the client may still be sending the current request's body."""
-        return self.conn.their_state is h11.SEND_BODY
-
-    def start_lingering(self) -> None:
-        self.lingering = True
-        self._cancel_timers()
-        self.flow.resume_reading()
-        raw = self._raw_transport()
-        raw.write_eof()
-        self._linger_timer = self.loop.call_later(self.limits.linger_s, self._close_now)
-
-    def _raw_transport(self) -> asyncio.Transport:
-        t = self.transport
-        return t._transport if isinstance(t, _LingeringTransport) else t
-
-    def _close_now(self) -> None:
-        self._cancel_timers()
-        raw = self._raw_transport()
-        if not raw.is_closing():
-            raw.close()
-
-    def _cancel_timers(self) -> None:
-        for name in ("_header_timer", "_body_timer", "_linger_timer"):
-            timer = getattr(self, name)
-            if timer is not None:
-                timer.cancel()
-                setattr(self, name, None)
-
-    def _arm_header_timer(self) -> None:
-        if self._header_timer is None:
-            self._header_timer = self.loop.call_later(
-                self.limits.header_timeout_s, self._timed_out, "headers"
-            )
-
-    def _follow_request_state(self) -> None:
-        """Arm or cancel the deadlines after h11 has moved: waiting for a request (headers
-        deadline), receiving a body (rate deadline), or neither."""
-        state = self.conn.their_state
-        if state is h11.IDLE:
-            self._arm_header_timer()
-            return
-        if self._header_timer is not None:
-            self._header_timer.cancel()
-            self._header_timer = None
-        if state is h11.SEND_BODY:
-            if self._body_timer is None:
-                now = self.loop.time()
-                self._body_start = self._body_checked = now
-                self._body_bytes, self._body_paused_s = 0, 0.0
-                self._body_timer = self.loop.call_later(self._body_wait(), self._check_body)
-        elif self._body_timer is not None:
-            self._body_timer.cancel()
-            self._body_timer = None
-
-    def _body_wait(self) -> float:
-        """Seconds until the body received so far falls below the minimum rate."""
-        lim = self.limits
-        due = (
-            self._body_start
-            + self._body_paused_s
-            + lim.body_grace_s
-            + self._body_bytes / lim.body_min_bytes_per_s
-        )
-        return max(due - self.loop.time(), _MIN_CHECK_S)
-
-    def _check_body(self) -> None:
-        self._body_timer = None
-        if self.conn.their_state is not h11.SEND_BODY or self.lingering:
-            return
-        now = self.loop.time()
-        if self.flow.read_paused:  # the server is not reading: not the client's time
-            self._body_paused_s += now - self._body_checked
-        self._body_checked = now
-        lim = self.limits
-        allowed = now - self._body_start - self._body_paused_s - lim.body_grace_s
-        if self.flow.read_paused or self._body_bytes >= allowed * lim.body_min_bytes_per_s:
-            self._body_timer = self.loop.call_later(self._body_wait(), self._check_body)
-            return
-        self._timed_out("body")
-
-    def _timed_out(self, phase: str) -> None:
-        """Answer 408 where an answer can still be sent, then close the connection."""
-        if phase == "headers":
-            self._header_timer = None
-        raw = self._raw_transport()
-        if raw.is_closing() or self.lingering:
-            return
-        cycle = self.cycle
-        if phase == "headers":
-            can_answer = self.conn.their_state is h11.IDLE and self.conn.our_state is h11.IDLE
-        else:
-            can_answer = cycle is not None and not cycle.response_started
-        if can_answer:
-            if cycle is not None and not cycle.response_complete:
-                cycle.response_started = True
-            raw.write(_TIMEOUT_RESPONSE)
-        if cycle is not None and not cycle.response_complete:
-            cycle.disconnected = True  # the application's next receive() is a disconnect
-            cycle.message_event.set()
-        self.logger.info(
-            "%s: closed a connection whose request %s did not arrive in time",
-            f"{self.client[0]}:{self.client[1]}" if self.client else "client",
-            "headers" if phase == "headers" else "body",
-        )
-        self._close_now()
-
-
-def guarded_protocol(limits: ConnectionLimits) -> type[GuardedH11Protocol]:
-    """A :class:`GuardedH11Protocol` with ``limits``, for ``uvicorn.run(http=...)``."""
-    return type("GuardedH11Protocol", (GuardedH11Protocol,), {"limits": limits})
 
 
 UPLOAD_DOC: Final[dict[str, Any]] = {

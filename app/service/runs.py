@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from .service_logs import LogStore, LogStoreError, jsonable
+from .logs import LogStore, LogStoreError, jsonable
 
 PROGRESS_EVERY_S: Final = 0.1
 """A worker reports its progress at most this often (and after its last frame)."""

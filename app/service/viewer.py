@@ -7,7 +7,7 @@ that is already open reconnects by itself (viser's client retries) and shows the
 viewer runs in its own process so that its rendering never competes with the API for the GIL
 and a viewer failure cannot take the server down.
 
-The child (``python -m bpda_slam.app.service_viewer LOG HOST PORT``) prints one JSON line
+The child (``python -m bpda_slam.app.service.viewer LOG HOST PORT``) prints one JSON line
 ``{"port": ..., "url": ...}`` once it serves, and stops when its standard input closes (the
 service stops it that way, and a service that dies takes its viewer with it).
 """
@@ -79,7 +79,7 @@ class ViewerManager:
         cmd = [
             sys.executable,
             "-m",
-            "bpda_slam.app.service_viewer",
+            "bpda_slam.app.service.viewer",
             str(path),
             self.host,
             str(self.requested_port),
@@ -163,10 +163,10 @@ def _stop_process(proc: subprocess.Popen[str], pump: threading.Thread | None = N
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m bpda_slam.app.service_viewer LOG HOST PORT``: serve LOG until stdin closes."""
+    """``python -m bpda_slam.app.service.viewer LOG HOST PORT``: serve LOG until stdin closes."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 3:
-        print("usage: python -m bpda_slam.app.service_viewer LOG HOST PORT", file=sys.stderr)
+        print("usage: python -m bpda_slam.app.service.viewer LOG HOST PORT", file=sys.stderr)
         return 2
     log, host, port = args[0], args[1], int(args[2])
     from bpda_slam.viewer.app import serve_log
