@@ -393,7 +393,7 @@ def test_the_viewer_says_a_killed_run_was_cut_short(tmp_path: Path) -> None:
     finally:
         model.close()
     from bpda_slam.viewer.app import serve_log
-    from bpda_slam.viewer.testing import ProtocolClient
+    from bpda_slam.viewer.protocol_client import ProtocolClient
 
     handle = serve_log(path, port=0, block=False, announce=False, prewarm=False)
     try:

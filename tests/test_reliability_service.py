@@ -22,8 +22,7 @@ from typing import Any
 
 import httpx
 import pytest
-
-from bpda_slam.app.service_testing import ServiceProcess, stderr_problems
+from helpers.service import ServiceProcess, stderr_problems
 
 RUN_SPEC = "sim:office?frames=150"
 SCENARIO_SPEC = "sim:office?frames=40"

@@ -24,8 +24,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-
-from bpda_slam.app.service_testing import ServiceProcess, port_open
+from helpers.service import ServiceProcess, port_open
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"

@@ -13,9 +13,9 @@ from typing import Any
 
 import httpx
 import pytest
+from helpers.service import ServiceProcess
 
 from bpda_slam.app.bench.viewer import CHROMIUM_FLAGS
-from bpda_slam.app.service_testing import ServiceProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"

@@ -48,7 +48,7 @@ from bpda_slam.viewer.model import (
 )
 from bpda_slam.viewer.rerun import Toggles, config_key
 from bpda_slam.viewer.scene import decision_kind, ellipsoids, legend_html, wxyz_from_matrix, wxyz_of
-from bpda_slam.viewer.testing import ProtocolClient, scrub_timings
+from bpda_slam.viewer.protocol_client import ProtocolClient, scrub_timings
 from bpda_slam.viewer.timeline import PlayClock, RenderWorker, next_event, slider_marks
 
 SPEC = "sim:aliased?frames=80&spacing=0.5"

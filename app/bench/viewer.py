@@ -10,7 +10,7 @@ Three measurements of one run log, in one run, on this machine:
   frames (the viewer reads the rest after drawing it); **whole log** is the time until the
   readout shows the log's last frame, which the viewer jumps to once the whole log is in.
 - **scrub**: the server-side time to apply a scrub to random frames
-  (:func:`bpda_slam.viewer.testing.scrub_timings`, a headless protocol client).
+  (:func:`bpda_slam.viewer.protocol_client.scrub_timings`, a headless protocol client).
 - **re-run**: a protocol client flips the tempering toggle ``rerun_delay`` seconds after its
   session has drawn; the time until the re-run has finished and its metrics table is shown.
 
@@ -150,7 +150,7 @@ def first_frame_times(
 def scrub_times(log: Path, n: int = 200, seed: int = 0) -> list[float]:
     """Server-side milliseconds of ``n`` scrubs to random frames of ``log``."""
     from bpda_slam.viewer.app import serve_log
-    from bpda_slam.viewer.testing import scrub_timings
+    from bpda_slam.viewer.protocol_client import scrub_timings
 
     handle = serve_log(log, port=0, block=False, announce=False, prewarm=False)
     try:
@@ -168,7 +168,7 @@ def rerun_seconds(log: Path, delay: float = 3.0, timeout: float = 600.0) -> floa
     """Seconds from flipping the tempering toggle (``delay`` s after the session drew its
     first frame) to the re-run finished and its metrics table shown."""
     from bpda_slam.viewer.app import serve_log
-    from bpda_slam.viewer.testing import ProtocolClient
+    from bpda_slam.viewer.protocol_client import ProtocolClient
 
     handle = serve_log(log, port=0, block=False, announce=False, prewarm=True)
     try:

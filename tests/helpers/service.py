@@ -1,7 +1,6 @@
-"""Helpers for tests and scripts that drive a real ``bpda-slam serve`` process (the service's
-counterpart of ``bpda_slam.viewer.testing``): free loopback ports and a server subprocess that
-is started, waited for and stopped, with its standard error kept apart so that a test can
-check it for tracebacks and warnings."""
+"""Test helpers that drive a real ``bpda-slam serve`` process: free loopback ports and a server
+subprocess that is started, waited for and stopped, with its standard error kept apart so that
+a test can check it for tracebacks and warnings."""
 
 from __future__ import annotations
 
