@@ -22,7 +22,8 @@ What counts as identical:
   ``_ms_p95`` or ``_ms_per_frame``);
 - converted files (the ROS 2 bag): byte for byte;
 - run logs: equal through the reader ``bpda_slam.datasets.runlog``: metadata (timing fields
-  aside), counts, topics and message counts, stamps, online and converged trajectories,
+  aside), the file status (its byte counts aside: they include the compressed timings),
+  counts, topics and message counts, stamps, online and converged trajectories,
   snapshots, ground truth, and frame by frame :meth:`RunLog.state_at` (trajectory, landmarks,
   detections, association records) apart from the frame's measured front-end and back-end
   times. The raw bytes of every message except ``/bpda/timings`` are compared as well and
@@ -310,6 +311,14 @@ def _metadata_values(metadata: Mapping[str, Mapping[str, str]]) -> dict[str, Any
     return out
 
 
+def _status_values(status: Any) -> dict[str, Any]:
+    """A run log's file status without its byte counts: the file's size (and a cut's offset)
+    include the compressed ``/bpda/timings`` messages, whose measured times differ from run to
+    run."""
+    values = _normal(status)
+    return {k: v for k, v in values.items() if k not in ("size", "offset")}
+
+
 def compare_json(a: Path, b: Path, diff: Diff) -> None:
     """Value-for-value comparison of two JSON files."""
     compare_values(
@@ -336,7 +345,7 @@ def compare_logs(a: Path, b: Path, diff: Diff) -> None:
     with open_log(a) as la, open_log(b) as lb:
         whole = {
             "metadata": (_metadata_values(la.metadata), _metadata_values(lb.metadata)),
-            "status": (la.status, lb.status),
+            "status": (_status_values(la.status), _status_values(lb.status)),
             "truncated": (la.truncated, lb.truncated),
             "class_names": (list(la.class_names), list(lb.class_names)),
             "counts": (la.counts, lb.counts),
