@@ -46,9 +46,9 @@ from bpda_slam.viewer.model import (
     pack_deltas,
     unpack_deltas,
 )
-from bpda_slam.viewer.rerun import Toggles, config_key
-from bpda_slam.viewer.scene import decision_kind, ellipsoids, legend_html, wxyz_from_matrix, wxyz_of
 from bpda_slam.viewer.protocol_client import ProtocolClient, scrub_timings
+from bpda_slam.viewer.estimator_runs import Toggles, config_key
+from bpda_slam.viewer.scene import decision_kind, ellipsoids, legend_html, wxyz_from_matrix, wxyz_of
 from bpda_slam.viewer.timeline import PlayClock, RenderWorker, next_event, slider_marks
 
 SPEC = "sim:aliased?frames=80&spacing=0.5"
@@ -833,7 +833,7 @@ def test_an_orphaned_rerun_worker_exits(run: dict[str, Any], tmp_path: Path) -> 
     script.write_text(
         "import sys, time\n"
         "from bpda_slam.viewer.model import LogRun\n"
-        "from bpda_slam.viewer.rerun import RerunService\n"
+        "from bpda_slam.viewer.estimator_runs import RerunService\n"
         "m = LogRun(sys.argv[1])\n"
         "svc = RerunService(sys.argv[1], m, m.inputs, prewarm=True)\n"
         "print(svc._workers[0].process.pid, flush=True)\n"
@@ -881,7 +881,7 @@ def test_metrics_table_shows_the_noise_calibration() -> None:
     from bpda_slam.app.run import build_config
     from bpda_slam.app.run import run as run_dataset
     from bpda_slam.viewer.app import metrics_table_html
-    from bpda_slam.viewer.rerun import Toggles, Variant
+    from bpda_slam.viewer.estimator_runs import Toggles, Variant
 
     metrics = run_dataset("sim:office?frames=80", build_config()).metrics
     assert metrics["nis_dim"] in (2, 3) and metrics.get("calibration_summary")

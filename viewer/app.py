@@ -53,7 +53,7 @@ from .model import (
     ViewerError,
 )
 from .plots import Plots
-from .rerun import (
+from .estimator_runs import (
     BACKEND_MODES,
     STRATEGIES,
     RerunService,
