@@ -34,6 +34,7 @@ from bpda_slam.datasets import runlog as rl
 from bpda_slam.datasets.registry import open_dataset
 from bpda_slam.datasets.runlog import RunLogWriter
 from bpda_slam.viewer.app import ViewerHandle, serve_demo, serve_log
+from bpda_slam.viewer.estimator_runs import Toggles, config_key
 from bpda_slam.viewer.evaluation import compute_run_metrics
 from bpda_slam.viewer.inspector import association_html, judge, landmark_html
 from bpda_slam.viewer.model import (
@@ -47,7 +48,6 @@ from bpda_slam.viewer.model import (
     unpack_deltas,
 )
 from bpda_slam.viewer.protocol_client import ProtocolClient, scrub_timings
-from bpda_slam.viewer.estimator_runs import Toggles, config_key
 from bpda_slam.viewer.scene import decision_kind, ellipsoids, legend_html, wxyz_from_matrix, wxyz_of
 from bpda_slam.viewer.timeline import PlayClock, RenderWorker, next_event, slider_marks
 

@@ -34,6 +34,15 @@ import numpy as np
 from bpda_slam.core.config import Config, ConfigError, apply_dataset_settings
 from bpda_slam.core.types import LandmarkStatus
 
+from .estimator_runs import (
+    BACKEND_MODES,
+    STRATEGIES,
+    RerunService,
+    Toggles,
+    Variant,
+    config_key,
+    resolve_config,
+)
 from .evaluation import TABLE_ROWS
 from .inspector import (
     EMPTY_ASSOCIATION,
@@ -53,15 +62,6 @@ from .model import (
     ViewerError,
 )
 from .plots import Plots
-from .estimator_runs import (
-    BACKEND_MODES,
-    STRATEGIES,
-    RerunService,
-    Toggles,
-    Variant,
-    config_key,
-    resolve_config,
-)
 from .scene import (
     DETECTION_SIZE,
     Click,
