@@ -11,8 +11,9 @@ import enum
 from collections.abc import Set as AbstractSet
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .existence import ConfirmationRule
 from .types import BackendMode
 
 
@@ -88,18 +89,52 @@ class TemperingConfig(_Section):
 
 
 class LandmarkConfig(_Section):
-    """Confirmation (DESIGN.md §2.7) and merging (§6 "after any merges") of landmarks."""
+    """Confirmation (DESIGN.md §2.7 as docs/design-existence.md defines it) and merging (§6
+    "after any merges") of landmarks."""
 
-    min_observations: float = Field(3.0, gt=0)
-    tentative_timeout: int = Field(10, ge=1)
+    rule: ConfirmationRule = Field(
+        ConfirmationRule.EXISTENCE,
+        description="existence: the existence probability of docs/design-existence.md; count: "
+        "the soft count reaching min_observations within tentative_timeout visible frames "
+        "(DESIGN.md §2.7 old, kept for the ablation)",
+    )
+    p_confirm: float = Field(
+        0.999, gt=0, lt=1, description="existence probability that confirms a landmark"
+    )
+    p_discard: float = Field(
+        0.01, gt=0, lt=1, description="existence probability below which a tentative is discarded"
+    )
+    pd_prior_mean: float = Field(0.5, gt=0, lt=1, description="Beta prior mean of P_D")
+    pd_prior_strength: float = Field(
+        2.0, ge=0, description="pseudo-frames of the Beta prior of the global P_D"
+    )
+    pd_class_strength: float = Field(
+        20.0, ge=0, description="pseudo-frames shrinking each class's P_D to the global one"
+    )
+    clutter_prior_rate: float = Field(
+        1.0, gt=0, description="Gamma prior mean of the clutter detections per frame"
+    )
+    birth_prior_rate: float = Field(
+        0.1, gt=0, description="Gamma prior mean of the new landmarks per frame"
+    )
+    rate_prior_frames: float = Field(
+        10.0, ge=0, description="pseudo-frames of the clutter and birth rates' Gamma priors"
+    )
+    clutter_class_strength: float = Field(
+        10.0, ge=0, description="pseudo-detections shrinking each class's clutter share to 1/K"
+    )
+    min_observations: float = Field(3.0, gt=0, description="rule = count: the soft count to reach")
+    tentative_timeout: int = Field(
+        10, ge=1, description="rule = count: predicted-visible frames before a discard"
+    )
     confirm_probability: float = Field(
         1.0,
         ge=0.5,
         le=1,
-        description="also confirm a tentative landmark once the probability that it was seen "
-        "min_observations times (Poisson-binomial over its association weights) reaches this; "
-        "1: the soft count alone (DESIGN.md §2.7), which three sightings with weights 0.99 "
-        "(n = 2.98) never reach",
+        description="rule = count: also confirm a tentative landmark once the probability that "
+        "it was seen min_observations times (Poisson-binomial over its association weights) "
+        "reaches this; 1: the soft count alone (DESIGN.md §2.7 old), which three sightings "
+        "with weights 0.99 (n = 2.98) never reach",
     )
     merge: bool = Field(
         True,
@@ -113,6 +148,14 @@ class LandmarkConfig(_Section):
         description="largest fraction of the smaller landmark's frames in which both were "
         "observed that still allows a merge",
     )
+
+    @model_validator(mode="after")
+    def _thresholds(self) -> LandmarkConfig:
+        if self.p_discard >= self.p_confirm:
+            raise ValueError(
+                f"landmarks.p_discard ({self.p_discard}) must be below p_confirm ({self.p_confirm})"
+            )
+        return self
 
 
 class LoopClosureConfig(_Section):

@@ -20,6 +20,15 @@ import numpy as np
 from .backend import Backend
 from .config import CalibrationMode, Config, Strategy
 from .crp import log_new_likelihood
+from .existence import (
+    ConfirmationRule,
+    ExistencePriors,
+    HeightBand,
+    ObservedSensor,
+    SensorStatistics,
+    logit,
+    visible_volume,
+)
 from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
 from .landmarks import CONFIRMED, DISCARDED, LandmarkMap
 from .noise_calibration import (
@@ -69,13 +78,35 @@ class Estimator:
             raise EstimatorError("a data set needs at least one class name")
         self.sensor = sensor
         fe = config.frontend
+        lm = config.landmarks
+        self._existence = lm.rule is ConfirmationRule.EXISTENCE
         self.map = LandmarkMap(
             self.K,
             fe.a0,
-            config.landmarks.min_observations,
-            config.landmarks.tentative_timeout,
-            config.landmarks.confirm_probability,
+            lm.min_observations,
+            lm.tentative_timeout,
+            lm.confirm_probability,
+            rule=lm.rule,
+            log_odds_confirm=logit(lm.p_confirm),
+            log_odds_discard=logit(lm.p_discard),
         )
+        # existence (docs/design-existence.md): the run's sensor statistics, the field of view
+        # seen when the data give none, the height band of the clutter volume
+        self.sensor_stats = SensorStatistics(
+            self.K,
+            ExistencePriors(
+                pd_mean=lm.pd_prior_mean,
+                pd_strength=lm.pd_prior_strength,
+                pd_class_strength=lm.pd_class_strength,
+                clutter_rate=lm.clutter_prior_rate,
+                birth_rate=lm.birth_prior_rate,
+                rate_frames=lm.rate_prior_frames,
+                class_strength=lm.clutter_class_strength,
+            ),
+        )
+        self._observed_sensor = ObservedSensor()
+        self._height_band = HeightBand()
+        self._pred_class: dict[tuple[int, int], int] = {}
         self.backend = Backend.from_config(config.backend)
         self.strategy = make_strategy(config)
         self.d2_max = gate_threshold(fe.gate_probability)
@@ -255,9 +286,9 @@ class Estimator:
         changed: set[int] = set(lc_changed)
         records = [self._apply(frame.index, h, changed) for h in hyps]
         self.map.flush()
-        changed.update(self.map.confirm_ready())
+        doomed = self._confirm(frame.index, T_pred, changed)
         merged = self._merge(changed)
-        removed, rejected = self._expire(frame.index, T_pred)
+        removed, rejected = self._expire(frame.index, T_pred, doomed)
         removed = lc_removed + merged + removed
         t1 = time.perf_counter()
 
@@ -435,6 +466,31 @@ class Estimator:
         self._fits.append({"frame": None, "switched": res.calibrated, **res.as_dict()})
         return res
 
+    def existence_report(self) -> dict[str, object]:
+        """The learned sensor statistics and the rule's thresholds (docs/design-existence.md
+        §5), for the run summary; ``{"rule": "count"}`` under the old rule."""
+        lm = self.config.landmarks
+        if not self._existence:
+            return {"rule": lm.rule.value}
+        sensor = self._visibility_sensor()
+        out: dict[str, object] = {
+            "rule": lm.rule.value,
+            "p_confirm": lm.p_confirm,
+            "p_discard": lm.p_discard,
+            "visibility": "sensor metadata"
+            if self.sensor is not None
+            else "observed field of view",
+            "max_range": None if sensor is None else sensor.max_range,
+            "horizontal_fov_deg": None if sensor is None else sensor.horizontal_fov_deg,
+            "height_band": self._height_band.height(),
+            "volume": None
+            if sensor is None
+            else visible_volume(sensor, self._height_band.height()),
+            "tentative_at_end": int(np.sum(self.map.status[: self.map.size] == 0)),
+        }
+        out.update(self.sensor_stats.summary(self.class_names))
+        return out
+
     def calibration_report(self) -> dict[str, object]:
         """The run's noise calibration and consistency (DESIGN.md §2.9): the model in use,
         the fits made, and a fit over all the run's re-observations with the NIS of the stated
@@ -598,6 +654,10 @@ class Estimator:
         range2 = np.einsum("ij,ij->i", z, z).tolist()
         self._det_scales = list(zip(range2, np.trace(R, axis1=1, axis2=2).tolist(), strict=True))
         self._max_range_seen = max(self._max_range_seen, float(np.linalg.norm(z, axis=1).max()))
+        if self._existence:
+            if self.sensor is None:
+                self._observed_sensor.add(z)
+            self._height_band.add(zw[:, 2], Rw[:, 2, 2])
         return [
             DetectionInput(
                 index=i if d.source_index is None else d.source_index,
@@ -632,16 +692,22 @@ class Estimator:
         per-call overhead dominates at a handful of candidates."""
         det = h.det
         cfg = self.config
+        pred_class = int(np.argmax(det.s))
         if h.reject:
             self.assignment[(frame, det.index)] = None
+            if self._existence:
+                self.sensor_stats.add_clutter(np.array([pred_class]))
             return self._record(frame, h, Decision.REJECTED, None)
+        if self._existence:
+            self._pred_class[(frame, det.index)] = pred_class
         weights = h.weights.tolist()
         cand = h.cand.tolist()
         k_dom = max(range(len(weights)), key=weights.__getitem__)  # the first largest
         floor = cfg.backend.null_weight_floor
         new_w = weights[-1]
         if k_dom == len(cand):  # "new" wins
-            j = self.map.birth(det.zw, det.Rw, det.s, frame, det.index)
+            l0 = self.sensor_stats.birth_log_odds() if self._existence else 0.0
+            j = self.map.birth(det.zw, det.Rw, det.s, frame, det.index, l0)
             self.counts["births"] += 1
             self._born_since_search = True
             if self._oracle and det.gt_landmark is not None:
@@ -659,13 +725,34 @@ class Estimator:
                 self._revisit_due = True
             w_min = cfg.frontend.min_component_weight
             kept = [k for k in range(len(cand)) if weights[k] >= w_min]
+            log_lik = h.log_lik.tolist() if self._existence else None
             if self.strategy.soft_update:
                 for k in kept:
                     lm = cand[k]
-                    self.map.update(lm, det.zw, det.Rw_inv, det.s, weights[k], frame, det.index)
+                    self.map.update(
+                        lm,
+                        det.zw,
+                        det.Rw_inv,
+                        det.s,
+                        weights[k],
+                        frame,
+                        det.index,
+                        None if log_lik is None else log_lik[k],
+                        pred_class,
+                    )
                     changed.add(lm)
             else:
-                self.map.update(j, det.zw, det.Rw_inv, det.s, 1.0, frame, det.index)
+                self.map.update(
+                    j,
+                    det.zw,
+                    det.Rw_inv,
+                    det.s,
+                    1.0,
+                    frame,
+                    det.index,
+                    None if log_lik is None else log_lik[k_dom],
+                    pred_class,
+                )
             components = [(j, weights[k_dom])]
             if self.strategy.mixture_factor:
                 components += [(cand[k], weights[k]) for k in kept if k != k_dom]
@@ -817,6 +904,8 @@ class Estimator:
     def _merge_pair(self, lose: int, keep: int) -> None:
         """Fold landmark ``lose`` into ``keep``: map, back-end, assignments."""
         m = self.map
+        if self._existence and m.status[lose] == CONFIRMED and m.status[keep] == CONFIRMED:
+            self.sensor_stats.add_birth(-1)  # one object was counted twice
         m.merge(lose, keep)
         m.flush()
         self.backend.merge_landmark(lose, keep)
@@ -967,17 +1056,64 @@ class Estimator:
         )
         return set(moving.tolist()) | set(dst.tolist()), [int(i) for i in src]
 
-    def _expire(self, frame: int, T: np.ndarray) -> tuple[list[int], list[tuple[int, int]]]:
-        """Discard tentative landmarks past their timeout (DESIGN.md §2.7)."""
-        expired = self.map.age_tentative(frame, T, self.sensor)
+    def _visibility_sensor(self) -> SensorModel | None:
+        """The sensor that predicts visibility: the data's, else the field of view seen so far
+        (:class:`~.existence.ObservedSensor`, docs/design-existence.md §6)."""
+        return self.sensor if self.sensor is not None else self._observed_sensor.model()
+
+    def _log_clutter(self) -> np.ndarray:
+        """``log kappa`` of a detection by predicted class (K,): the learned clutter rate over
+        the visible volume times the class's share (docs/design-existence.md §3, §6)."""
+        sensor = self._visibility_sensor()
+        volume = visible_volume(sensor, self._height_band.height()) if sensor else 1.0
+        st = self.sensor_stats
+        return np.log(st.clutter_rate() / volume) + np.log(st.clutter_class_share())
+
+    def _confirm(self, frame: int, T: np.ndarray, changed: set[int]) -> list[int]:
+        """The confirmation rule of ``landmarks.rule`` (DESIGN.md §2.7 as
+        docs/design-existence.md defines it): the existence update of the frame, or the
+        soft count (rule = count). Adds the confirmed ids to ``changed`` and returns the ids
+        whose existence fell to ``p_discard`` (discarded by :meth:`_expire`)."""
+        if not self._existence:
+            changed.update(self.map.confirm_ready())
+            return []
+        self.sensor_stats.add_frame()
+        confirmed, doomed = self.map.update_existence(
+            frame, T, self._visibility_sensor(), self.sensor_stats, self._log_clutter()
+        )
+        self.sensor_stats.add_birth(len(confirmed))
+        changed.update(confirmed)
+        return doomed
+
+    def _expire(
+        self, frame: int, T: np.ndarray, doomed: Sequence[int] = ()
+    ) -> tuple[list[int], list[tuple[int, int]]]:
+        """Discard tentative landmarks: past their timeout (rule = count) or with an existence
+        probability at or below ``p_discard`` (docs/design-existence.md §4). Their detections
+        are rejected and, with the existence rule, counted as clutter (§5)."""
+        m = self.map
+        if self._existence:
+            expired = [
+                j
+                for j in doomed
+                if m.is_active(j)
+                and m.status[j] != CONFIRMED
+                and m.log_odds[j] <= m.log_odds_discard
+            ]
+        else:
+            expired = m.age_tentative(frame, T, self.sensor)
         rejected: list[tuple[int, int]] = []
         for j in expired:
             self.backend.remove_landmark(j)
             self.map.discard(j)
             self.counts["discarded"] += 1
-            for key in self._by_landmark.pop(j, []):
+            keys = self._by_landmark.pop(j, [])
+            for key in keys:
                 self.assignment[key] = None
                 rejected.append(key)
+            if self._existence and keys:
+                pc = self._pred_class
+                self.sensor_stats.add_clutter(np.array([pc.get(k, 0) for k in keys]))
             if self._oracle:
                 for g, lj in list(self.gt_to_landmark.items()):
                     if lj == j:
@@ -1057,5 +1193,6 @@ class Estimator:
                 "strategy": self.strategy.name,
                 "loop_closures": list(self.loop_closures),
                 "calibration": calibration,
+                "existence": self.existence_report(),
             },
         )

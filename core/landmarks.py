@@ -1,9 +1,12 @@
 """Semantic Gaussians: the growing landmark map, its closed-form update and the
-confirmation rule (DESIGN.md §1, §2.6, §2.7).
+confirmation rules (DESIGN.md §1, §2.6; §2.7 as docs/design-existence.md defines it).
 
 A landmark keeps its position in information form (``Lambda``, ``eta``; mean
 ``mu = Lambda^-1 eta``, covariance ``Sigma = Lambda^-1``), Dirichlet pseudo-counts ``a`` over the
-K classes and a soft observation count ``n``. Storage is columnar (numpy arrays indexed by
+K classes, a soft observation count ``n`` (the CRP prior's ``n_j``) and the log-odds of its
+existence (docs/design-existence.md; ``landmarks.rule = existence``). The old rule
+(``landmarks.rule = count``, DESIGN.md §2.7 before the existence issue) confirms on the soft
+count and discards after a timeout; both live here. Storage is columnar (numpy arrays indexed by
 landmark id) so the gate and the spatial index work on arrays, not Python objects.
 """
 
@@ -13,6 +16,7 @@ import math
 
 import numpy as np
 
+from .existence import ConfirmationRule, SensorStatistics, frame_log_likelihood_ratio
 from .gating import SpatialIndex
 from .types import LandmarkState, LandmarkStatus, SensorModel
 
@@ -35,8 +39,14 @@ class LandmarkMap:
         min_observations: float,
         tentative_timeout: int,
         confirm_probability: float = 1.0,
+        rule: ConfirmationRule = ConfirmationRule.COUNT,
+        log_odds_confirm: float = math.inf,
+        log_odds_discard: float = -math.inf,
     ):
         self.K = int(num_classes)
+        self.rule = rule
+        self.log_odds_confirm = float(log_odds_confirm)
+        self.log_odds_discard = float(log_odds_discard)
         self.confirm_probability = float(confirm_probability)
         self.a0 = float(a0)
         self.min_observations = float(min_observations)
@@ -53,6 +63,13 @@ class LandmarkMap:
         self.created = np.zeros(cap, dtype=np.int64)
         self.last_seen = np.zeros(cap, dtype=np.int64)
         self.visible_frames = np.zeros(cap, dtype=np.int64)
+        self.log_odds = np.zeros(cap)
+        self.confirmed_at = np.full(cap, -1, dtype=np.int64)
+        self.misses = np.zeros(cap, dtype=np.int64)
+        self.hit_evidence = np.zeros(cap)  # sum of the hits' log-likelihood ratios
+        # per tentative landmark: (frame, log-odds after the frame) while it is tentative
+        self.existence_history: dict[int, list[tuple[int, float]]] = {}
+        self._frame_hits: dict[int, list[tuple[float, float, int]]] = {}
         self.detections: list[list[tuple[int, int, float]]] = []
         self.index = SpatialIndex()
         self._max_eig = 0.0
@@ -76,6 +93,10 @@ class LandmarkMap:
             "created",
             "last_seen",
             "visible_frames",
+            "log_odds",
+            "confirmed_at",
+            "misses",
+            "hit_evidence",
         ):
             old = getattr(self, name)
             arr = np.zeros((new, *old.shape[1:]), dtype=old.dtype)
@@ -107,8 +128,17 @@ class LandmarkMap:
         self._max_eig = float(np.linalg.eigvalsh(self.cov[ids]).max()) if len(ids) else 0.0
 
     # ------------------------------------------------------------------ updates
-    def birth(self, zw: np.ndarray, Rw: np.ndarray, s: np.ndarray, frame: int, index: int) -> int:
-        """A new landmark at ``zw`` with covariance ``Rw`` and ``a = a0 + s`` (DESIGN.md §2.6)."""
+    def birth(
+        self,
+        zw: np.ndarray,
+        Rw: np.ndarray,
+        s: np.ndarray,
+        frame: int,
+        index: int,
+        log_odds: float = 0.0,
+    ) -> int:
+        """A new landmark at ``zw`` with covariance ``Rw`` and ``a = a0 + s`` (DESIGN.md §2.6),
+        its existence log-odds the birth prior ``log_odds`` (docs/design-existence.md §2)."""
         self._grow()
         j = self.size
         self.size += 1
@@ -119,13 +149,23 @@ class LandmarkMap:
         self.cov[j] = Rw
         self.a[j] = self.a0 + s
         self.n[j] = 1.0
-        self.status[j] = CONFIRMED if self.min_observations <= 1.0 else TENTATIVE
+        self.log_odds[j] = log_odds
+        self.misses[j] = 0
+        self.hit_evidence[j] = 0.0
+        if self.rule is ConfirmationRule.COUNT:
+            born_confirmed = self.min_observations <= 1.0
+        else:
+            born_confirmed = log_odds >= self.log_odds_confirm
+        self.status[j] = CONFIRMED if born_confirmed else TENTATIVE
+        self.confirmed_at[j] = frame if born_confirmed else -1
         self.created[j] = frame
         self.last_seen[j] = frame
         self.visible_frames[j] = 0
         self.detections.append([(frame, index, 1.0)])
         if self.status[j] == TENTATIVE:
             self._tentative.add(j)
+            if self.rule is ConfirmationRule.EXISTENCE:
+                self.existence_history[j] = [(frame, float(log_odds))]
         self._max_eig = max(self._max_eig, float(np.linalg.eigvalsh(Rw)[-1]))
         self.index.set(j, zw)
         return j
@@ -139,10 +179,13 @@ class LandmarkMap:
         w: float,
         frame: int,
         index: int,
+        log_lik: float | None = None,
+        pred_class: int = 0,
     ) -> None:
         """Weighted closed-form update (DESIGN.md §2.6): ``Lambda += w Rw^-1``,
         ``eta += w Rw^-1 zw``, ``a += w s``, ``n += w``. Mean and covariance are refreshed by
-        :meth:`flush`."""
+        :meth:`flush`. ``log_lik`` (``log L_ij``) and the detection's predicted class are kept
+        for this frame's existence update (docs/design-existence.md §3)."""
         if not self.is_active(j):
             raise LandmarkError(f"landmark {j} is not active")
         self.Lambda[j] += w * Rw_inv
@@ -151,6 +194,8 @@ class LandmarkMap:
         self.n[j] += w
         self.last_seen[j] = frame
         self.detections[j].append((frame, index, float(w)))
+        if log_lik is not None:
+            self._frame_hits.setdefault(j, []).append((float(w), float(log_lik), int(pred_class)))
         self._dirty.add(j)
 
     def flush(self) -> None:
@@ -201,8 +246,7 @@ class LandmarkMap:
         (:meth:`reached_min_observations`): confirm them."""
         done = [j for j in self._tentative if self.reached_min_observations(j)]
         for j in done:
-            self.status[j] = CONFIRMED
-            self._tentative.discard(j)
+            self._confirm(j, int(self.last_seen[j]))
         return done
 
     def age_tentative(
@@ -226,11 +270,101 @@ class LandmarkMap:
         expired = ids[self.visible_frames[ids] > self.tentative_timeout]
         return [int(j) for j in expired if not self.reached_min_observations(int(j))]
 
+    def update_existence(
+        self,
+        frame: int,
+        T_world_body: np.ndarray,
+        sensor: SensorModel | None,
+        stats: SensorStatistics,
+        log_clutter: np.ndarray,
+    ) -> tuple[list[int], list[int]]:
+        """The existence update of one frame (docs/design-existence.md §3-§5), after all of the
+        frame's updates.
+
+        Every tentative landmark born before this frame that is predicted visible (every frame
+        when ``sensor`` is None) or received a detection adds
+        :func:`~.existence.frame_log_likelihood_ratio` with its class's ``P_D``;
+        ``log_clutter`` (K,) is ``log kappa`` of a detection by predicted class. Those reaching
+        ``log_odds_confirm`` are confirmed. The confirmed landmarks predicted visible feed the
+        ``P_D`` statistics (frames after their confirmation only). Returns the ids confirmed
+        now and the tentative ids at or below ``log_odds_discard`` (the caller discards them)."""
+        hits, self._frame_hits = self._frame_hits, {}
+        R, t = T_world_body[:3, :3], T_world_body[:3, 3]
+        p_d = stats.p_detect()
+        cls = np.argmax(self.a[: self.size], axis=1) if self.size else np.zeros(0, np.int64)
+        confirmed: list[int] = []
+        doomed: list[int] = []
+        if self._tentative:
+            ids = np.fromiter(self._tentative, dtype=np.int64, count=len(self._tentative))
+            ids = ids[self.created[ids] < frame]
+            if len(ids):
+                vis = (
+                    np.ones(len(ids), dtype=bool)
+                    if sensor is None
+                    else sensor.visible((self.mean[ids] - t) @ R)
+                )
+                self.visible_frames[ids] += vis.astype(np.int64)
+                hit = np.fromiter((int(j) in hits for j in ids), dtype=bool, count=len(ids))
+                miss = ids[vis & ~hit]
+                self.log_odds[miss] += np.log1p(-p_d[cls[miss]])
+                self.misses[miss] += 1
+                for j in ids[hit].tolist():
+                    w, ll, pc = (np.asarray(v) for v in zip(*hits[j], strict=True))
+                    pd = float(p_d[cls[j]])
+                    inc = frame_log_likelihood_ratio(w, ll, log_clutter[pc], pd)
+                    self.log_odds[j] += inc
+                    self.hit_evidence[j] += inc - (1.0 - min(1.0, float(w.sum()))) * math.log1p(-pd)
+                for j in ids[vis | hit].tolist():
+                    lo = float(self.log_odds[j])
+                    self.existence_history.setdefault(j, []).append((frame, lo))
+                    if lo >= self.log_odds_confirm:
+                        self._confirm(j, frame)
+                        confirmed.append(j)
+                    elif lo <= self.log_odds_discard:
+                        doomed.append(j)
+        self._detection_statistics(frame, R, t, sensor, stats, hits, cls)
+        return confirmed, doomed
+
+    def _detection_statistics(
+        self,
+        frame: int,
+        R: np.ndarray,
+        t: np.ndarray,
+        sensor: SensorModel | None,
+        stats: SensorStatistics,
+        hits: dict[int, list[tuple[float, float, int]]],
+        cls: np.ndarray,
+    ) -> None:
+        """``P_D`` data of one frame: confirmed landmarks (confirmed before this frame)
+        predicted visible, or hit, with the weight they received (docs/design-existence.md §5)."""
+        if sensor is not None:
+            near = self.index.query_ball(t, sensor.max_range)
+            if len(near):
+                near = near[(self.status[near] == CONFIRMED)]
+                near = near[(self.confirmed_at[near] < frame) & (self.confirmed_at[near] >= 0)]
+            vis = near[sensor.visible((self.mean[near] - t) @ R)] if len(near) else near
+        else:
+            vis = np.zeros(0, dtype=np.int64)
+        got = [j for j in hits if self.status[j] == CONFIRMED and 0 <= self.confirmed_at[j] < frame]
+        ids = np.union1d(vis, np.asarray(got, dtype=np.int64)).astype(np.int64)
+        if not len(ids):
+            return
+        w = np.fromiter(
+            (sum(h[0] for h in hits.get(int(j), ())) for j in ids), dtype=float, count=len(ids)
+        )
+        stats.add_visible(cls[ids], w)
+
+    def _confirm(self, j: int, frame: int) -> None:
+        self.status[j] = CONFIRMED
+        self.confirmed_at[j] = frame
+        self._tentative.discard(j)
+
     def merge(self, j: int, into: int) -> None:
         """Fold landmark ``j`` into ``into`` and discard ``j``: the information form adds
         (both are sums of weighted detections, DESIGN.md §2.6), the Dirichlet counts add with
         the prior ``a0`` counted once, soft counts add. ``into`` is confirmed once its count
-        reaches ``min_observations``; call :meth:`flush` before reading it."""
+        reaches ``min_observations`` (``rule = count``) or its existence log-odds
+        ``log_odds_confirm`` (``rule = existence``); call :meth:`flush` before reading it."""
         if j == into or not (self.is_active(j) and self.is_active(into)):
             raise LandmarkError(f"cannot merge landmark {j} into {into}")
         self.Lambda[into] += self.Lambda[j]
@@ -239,11 +373,19 @@ class LandmarkMap:
         self.n[into] += self.n[j]
         self.last_seen[into] = max(self.last_seen[into], self.last_seen[j])
         self.detections[into].extend(self.detections[j])
-        if self.status[into] == TENTATIVE and (
-            self.status[j] == CONFIRMED or self.reached_min_observations(into)
-        ):
-            self.status[into] = CONFIRMED
-            self._tentative.discard(into)
+        # existence: the evidence of j's sightings joins into's (the prior and the misses
+        # counted once: the two were never seen in the same frame, docs/design-existence.md §4)
+        self.log_odds[into] += self.hit_evidence[j]
+        self.hit_evidence[into] += self.hit_evidence[j]
+        if self.rule is ConfirmationRule.COUNT:
+            ready = self.reached_min_observations(into)
+        else:
+            ready = bool(self.log_odds[into] >= self.log_odds_confirm)
+        if self.status[into] == TENTATIVE and (self.status[j] == CONFIRMED or ready):
+            self._confirm(into, int(self.last_seen[into]))
+        pending = self._frame_hits.pop(j, None)
+        if pending:
+            self._frame_hits.setdefault(into, []).extend(pending)
         self._dirty.add(into)
         self._dirty.discard(j)
         self.discard(j)

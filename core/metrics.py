@@ -38,6 +38,7 @@ from scipy.sparse.csgraph import (
 )
 from scipy.spatial import cKDTree
 
+from .existence import existence_metrics
 from .noise_calibration import calibration_metrics
 from .types import Dataset, RunSummary
 
@@ -754,5 +755,6 @@ def evaluate_run(dataset: Dataset, summary: RunSummary, match_radius: float) -> 
     )
     metrics["backend_recoveries"] = summary.backend_recoveries
     metrics.update(calibration_metrics(summary.extra.get("calibration")))
+    metrics.update(existence_metrics(summary.extra.get("existence")))
     metrics.update({f"{k}_decisions": v for k, v in summary.extra.get("counts", {}).items()})
     return metrics
