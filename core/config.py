@@ -104,6 +104,17 @@ class LandmarkConfig(_Section):
     p_discard: float = Field(
         0.01, gt=0, lt=1, description="existence probability below which a tentative is discarded"
     )
+    min_sightings: int = Field(
+        3,
+        ge=1,
+        description="rule = existence: frames in which a landmark was the dominant association "
+        "(birth included) before it can be confirmed (the SPRT's minimum sample)",
+    )
+    max_hit_llr: float | None = Field(
+        None,
+        gt=0,
+        description="rule = existence: cap on one detection's log(P_D L / kappa) (None: none)",
+    )
     pd_prior_mean: float = Field(0.5, gt=0, lt=1, description="Beta prior mean of P_D")
     pd_prior_strength: float = Field(
         2.0, ge=0, description="pseudo-frames of the Beta prior of the global P_D"

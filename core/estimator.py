@@ -89,6 +89,8 @@ class Estimator:
             rule=lm.rule,
             log_odds_confirm=logit(lm.p_confirm),
             log_odds_discard=logit(lm.p_discard),
+            min_sightings=lm.min_sightings,
+            max_hit_llr=math.inf if lm.max_hit_llr is None else lm.max_hit_llr,
         )
         # existence (docs/design-existence.md): the run's sensor statistics, the field of view
         # seen when the data give none, the height band of the clutter volume

@@ -193,7 +193,11 @@ class SensorStatistics:
 
 
 def frame_log_likelihood_ratio(
-    weights: np.ndarray, log_lik: np.ndarray, log_clutter: np.ndarray, p_d: float
+    weights: np.ndarray,
+    log_lik: np.ndarray,
+    log_clutter: np.ndarray,
+    p_d: float,
+    max_hit: float = math.inf,
 ) -> float:
     """One frame's existence increment of a landmark predicted visible
     (docs/design-existence.md §3): the expected log-likelihood ratio over the association
@@ -202,13 +206,16 @@ def frame_log_likelihood_ratio(
     ``weights`` (M,) are the association weights of the detections that went to the landmark
     this frame (scaled to sum at most 1: one object appears once per frame), ``log_lik`` (M,)
     their ``log L_i`` under it, ``log_clutter`` (M,) their ``log kappa_i``. No detection: a
-    miss, ``log(1 - P_D)``."""
+    miss, ``log(1 - P_D)``. ``max_hit`` caps each detection's ``log(P_D L_i / kappa_i)``
+    (docs/design-existence.md §3: clutter that repeats at one place is not the uniform clutter
+    the ratio assumes)."""
     w = np.asarray(weights, dtype=float)
     total = float(w.sum())
     if total > 1.0:
         w = w / total
         total = 1.0
-    hit = float(np.dot(w, math.log(p_d) + np.asarray(log_lik) - np.asarray(log_clutter)))
+    llr = np.minimum(math.log(p_d) + np.asarray(log_lik) - np.asarray(log_clutter), max_hit)
+    hit = float(np.dot(w, llr))
     return hit + (1.0 - total) * math.log(1.0 - p_d)
 
 

@@ -42,11 +42,15 @@ class LandmarkMap:
         rule: ConfirmationRule = ConfirmationRule.COUNT,
         log_odds_confirm: float = math.inf,
         log_odds_discard: float = -math.inf,
+        min_sightings: int = 1,
+        max_hit_llr: float = math.inf,
     ):
         self.K = int(num_classes)
         self.rule = rule
         self.log_odds_confirm = float(log_odds_confirm)
         self.log_odds_discard = float(log_odds_discard)
+        self.min_sightings = int(min_sightings)
+        self.max_hit_llr = float(max_hit_llr)
         self.confirm_probability = float(confirm_probability)
         self.a0 = float(a0)
         self.min_observations = float(min_observations)
@@ -66,6 +70,7 @@ class LandmarkMap:
         self.log_odds = np.zeros(cap)
         self.confirmed_at = np.full(cap, -1, dtype=np.int64)
         self.misses = np.zeros(cap, dtype=np.int64)
+        self.sightings = np.zeros(cap, dtype=np.int64)  # frames it was the dominant association
         self.hit_evidence = np.zeros(cap)  # sum of the hits' log-likelihood ratios
         # per tentative landmark: (frame, log-odds after the frame) while it is tentative
         self.existence_history: dict[int, list[tuple[int, float]]] = {}
@@ -96,6 +101,7 @@ class LandmarkMap:
             "log_odds",
             "confirmed_at",
             "misses",
+            "sightings",
             "hit_evidence",
         ):
             old = getattr(self, name)
@@ -151,11 +157,12 @@ class LandmarkMap:
         self.n[j] = 1.0
         self.log_odds[j] = log_odds
         self.misses[j] = 0
+        self.sightings[j] = 1
         self.hit_evidence[j] = 0.0
         if self.rule is ConfirmationRule.COUNT:
             born_confirmed = self.min_observations <= 1.0
         else:
-            born_confirmed = log_odds >= self.log_odds_confirm
+            born_confirmed = log_odds >= self.log_odds_confirm and self.min_sightings <= 1
         self.status[j] = CONFIRMED if born_confirmed else TENTATIVE
         self.confirmed_at[j] = frame if born_confirmed else -1
         self.created[j] = frame
@@ -285,7 +292,8 @@ class LandmarkMap:
         when ``sensor`` is None) or received a detection adds
         :func:`~.existence.frame_log_likelihood_ratio` with its class's ``P_D``;
         ``log_clutter`` (K,) is ``log kappa`` of a detection by predicted class. Those reaching
-        ``log_odds_confirm`` are confirmed. The confirmed landmarks predicted visible feed the
+        ``log_odds_confirm`` with at least ``min_sightings`` frames as the dominant association
+        (birth included) are confirmed. The confirmed landmarks predicted visible feed the
         ``P_D`` statistics (frames after their confirmation only). Returns the ids confirmed
         now and the tentative ids at or below ``log_odds_discard`` (the caller discards them)."""
         hits, self._frame_hits = self._frame_hits, {}
@@ -311,13 +319,14 @@ class LandmarkMap:
                 for j in ids[hit].tolist():
                     w, ll, pc = (np.asarray(v) for v in zip(*hits[j], strict=True))
                     pd = float(p_d[cls[j]])
-                    inc = frame_log_likelihood_ratio(w, ll, log_clutter[pc], pd)
+                    inc = frame_log_likelihood_ratio(w, ll, log_clutter[pc], pd, self.max_hit_llr)
                     self.log_odds[j] += inc
+                    self.sightings[j] += int(w.max() >= 0.5)
                     self.hit_evidence[j] += inc - (1.0 - min(1.0, float(w.sum()))) * math.log1p(-pd)
                 for j in ids[vis | hit].tolist():
                     lo = float(self.log_odds[j])
                     self.existence_history.setdefault(j, []).append((frame, lo))
-                    if lo >= self.log_odds_confirm:
+                    if lo >= self.log_odds_confirm and self.sightings[j] >= self.min_sightings:
                         self._confirm(j, frame)
                         confirmed.append(j)
                     elif lo <= self.log_odds_discard:
@@ -377,10 +386,14 @@ class LandmarkMap:
         # counted once: the two were never seen in the same frame, docs/design-existence.md §4)
         self.log_odds[into] += self.hit_evidence[j]
         self.hit_evidence[into] += self.hit_evidence[j]
+        self.sightings[into] += self.sightings[j]
         if self.rule is ConfirmationRule.COUNT:
             ready = self.reached_min_observations(into)
         else:
-            ready = bool(self.log_odds[into] >= self.log_odds_confirm)
+            ready = bool(
+                self.log_odds[into] >= self.log_odds_confirm
+                and self.sightings[into] >= self.min_sightings
+            )
         if self.status[into] == TENTATIVE and (self.status[j] == CONFIRMED or ready):
             self._confirm(into, int(self.last_seen[into]))
         pending = self._frame_hits.pop(j, None)

@@ -94,6 +94,22 @@ class ClutterParams(OfficeParams):
     fp_rate: FpRate = 2.5
 
 
+class PhantomsParams(OfficeParams):
+    """``sim:phantoms``: the office with transient false positives near real detections."""
+
+    phantoms: float = Field(
+        2.0, ge=0, le=20, description="phantoms per frame near the frame's true detections"
+    )
+    phantom_min: float = Field(0.4, ge=0, le=10, description="phantom distance, lower (m)")
+    phantom_max: float = Field(1.5, gt=0, le=20, description="phantom distance, upper (m)")
+
+    @model_validator(mode="after")
+    def _distances(self) -> PhantomsParams:
+        if self.phantom_min >= self.phantom_max:
+            raise ValueError("phantom_min must be below phantom_max")
+        return self
+
+
 class AliasedParams(SimParams):
     """``sim:aliased``: rows of identical objects."""
 
@@ -216,6 +232,13 @@ PRESETS: dict[str, Preset] = {
             _office,
         ),
         Preset(
+            "phantoms",
+            "the office with two transient false positives per frame 0.4-1.5 m from real "
+            "detections, random class evidence",
+            PhantomsParams,
+            _office,
+        ),
+        Preset(
             "loop", "a long ring corridor with large odometry drift and revisits", LoopParams, _loop
         ),
         Preset("large", "about 10,000 landmarks and 20,000 frames, for scale", LargeParams, _large),
@@ -268,6 +291,8 @@ def models_for(p: SimParams) -> tuple[DetectorModel, ClassifierModel, OdometryNo
         p_far=p.p_detect_far,
         scale=p.detection_noise,
         fp_rate=p.fp_rate,
+        phantom_rate=getattr(p, "phantoms", 0.0),
+        phantom_distance=(getattr(p, "phantom_min", 0.4), getattr(p, "phantom_max", 1.5)),
     )
     confusion = confusion_matrix(
         W.CLASS_NAMES, W.SIMILAR_PAIRS, p.confusion, p.background_confusion

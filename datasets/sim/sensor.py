@@ -37,6 +37,12 @@ class DetectorModel:
     False positives: ``Poisson(fp_rate)`` per frame, uniform in the volume of the field of view
     intersected with the height band ``z_band`` (world heights; the body frame is at z = 0),
     reported with the covariance ``R`` of a detection at their position.
+
+    Phantoms (``phantom_rate`` > 0, the ``sim:phantoms`` preset): per frame with at least one
+    true detection, ``phantom_rate`` false positives (an integer part always, the fraction with
+    that probability), each placed at a distance uniform in ``phantom_distance`` (m) in a
+    uniformly random 3D direction from one of the frame's true detections chosen at random;
+    transient (drawn afresh every frame), with random class evidence like other clutter.
     """
 
     sensor: SensorModel
@@ -48,6 +54,8 @@ class DetectorModel:
     scale: float = 1.0
     fp_rate: float = 0.2
     z_band: tuple[float, float] = (0.0, 2.0)
+    phantom_rate: float = 0.0
+    phantom_distance: tuple[float, float] = (0.4, 1.5)
 
     def detection_probability(self, r: np.ndarray) -> np.ndarray:
         """``p_d(r)`` for ranges ``(M,)`` (clipped to [0, 1])."""
@@ -107,6 +115,27 @@ class DetectorModel:
             p = np.stack([r * cos_el * np.cos(az), r * cos_el * np.sin(az), r * sin_el], axis=1)
             out = np.concatenate([out, p[(p[:, 2] >= lo) & (p[:, 2] <= hi)]])
         return out[:count]
+
+    def sample_phantoms(
+        self, rng: np.random.Generator, frame: np.ndarray, p_body: np.ndarray, num_frames: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Phantoms near the true detections: their frames ``(P,)`` and body positions
+        ``(P, 3)``, given the true detections' frames ``frame`` (M,) and noisy body positions
+        ``p_body`` (M, 3) of a ``num_frames``-frame run."""
+        if self.phantom_rate <= 0 or not len(frame):
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        counts = np.bincount(frame, minlength=num_frames)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        whole, frac = divmod(self.phantom_rate, 1.0)
+        n = np.where(counts > 0, int(whole) + (rng.random(num_frames) < frac), 0)
+        fr = np.repeat(np.arange(num_frames), n)
+        order = np.argsort(frame, kind="stable")
+        pick = order[starts[fr] + (rng.random(len(fr)) * counts[fr]).astype(np.int64)]
+        u = rng.standard_normal((len(fr), 3))
+        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+        lo, hi = self.phantom_distance
+        d = rng.uniform(lo, hi, len(fr))
+        return fr, p_body[pick] + d[:, None] * u
 
     def clutter_volume(self) -> float:
         """Volume (m³) of the field of view ∩ height band ``[0, h]``: where clutter lives.

@@ -166,7 +166,7 @@ def simulate(
     ``fp_rate`` leaves the odometry and the true detections (positions and class vectors)
     unchanged; only their order within a frame changes.
     """
-    s_odom, s_det, s_fp, s_cls, s_order = (np.random.default_rng(s) for s in seed.spawn(5))
+    s_odom, s_det, s_fp, s_cls, s_order, s_ph = (np.random.default_rng(s) for s in seed.spawn(6))
     T = world.T_world_body
     F = world.num_frames
     odom_T, odom_cov = simulate_odometry(s_odom, T, odometry)
@@ -197,6 +197,17 @@ def simulate(
     cov_fp = detector.covariance(z_fp) if z_fp.shape[0] else np.zeros((0, 3, 3))
     pred_fp = s_fp.integers(0, classifier.num_classes, fr_fp.shape[0])
     probs_fp, score_fp = classifier.sample_probabilities(s_fp, pred_fp)
+    # Phantoms (sim:phantoms): transient false positives near the true detections.
+    fr_ph, z_ph = detector.sample_phantoms(s_ph, fr, z_tp, F)
+    if len(fr_ph):
+        pred_ph = s_ph.integers(0, classifier.num_classes, fr_ph.shape[0])
+        probs_ph, score_ph = classifier.sample_probabilities(s_ph, pred_ph)
+        fr_fp = np.concatenate([fr_fp, fr_ph])
+        z_fp = np.concatenate([z_fp, z_ph])
+        cov_fp = np.concatenate([cov_fp, detector.covariance(z_ph)])
+        pred_fp = np.concatenate([pred_fp, pred_ph])
+        probs_fp = np.concatenate([probs_fp, probs_ph])
+        score_fp = np.concatenate([score_fp, score_ph])
 
     frame = np.concatenate([fr, fr_fp])
     pred = np.concatenate([pred_tp, pred_fp])
