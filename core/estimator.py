@@ -57,6 +57,9 @@ from .types import (
     Timings,
 )
 
+OBSERVED_FOV_FLOOR_DEG = 60.0
+"""Smallest horizontal field of view (deg) of the clutter volume without sensor metadata."""
+
 
 class EstimatorError(ValueError):
     """A frame the estimator cannot take (out of order, wrong number of classes)."""
@@ -485,9 +488,7 @@ class Estimator:
             "max_range": None if sensor is None else sensor.max_range,
             "horizontal_fov_deg": None if sensor is None else sensor.horizontal_fov_deg,
             "height_band": self._height_band.height(),
-            "volume": None
-            if sensor is None
-            else visible_volume(sensor, self._height_band.height()),
+            "volume": None if sensor is None else self._visible_volume(),
             "tentative_at_end": int(np.sum(self.map.status[: self.map.size] == 0)),
         }
         out.update(self.sensor_stats.summary(self.class_names))
@@ -1066,10 +1067,23 @@ class Estimator:
     def _log_clutter(self) -> np.ndarray:
         """``log kappa`` of a detection by predicted class (K,): the learned clutter rate over
         the visible volume times the class's share (docs/design-existence.md §3, §6)."""
-        sensor = self._visibility_sensor()
-        volume = visible_volume(sensor, self._height_band.height()) if sensor else 1.0
+        volume = self._visible_volume()
         st = self.sensor_stats
         return np.log(st.clutter_rate() / volume) + np.log(st.clutter_class_share())
+
+    def _visible_volume(self) -> float:
+        """``V`` of docs/design-existence.md §6; with the observed field of view, its horizontal
+        angle counts at least ``OBSERVED_FOV_FLOOR_DEG`` (the first detections, all in one
+        direction, would otherwise make the volume and so the clutter density degenerate)."""
+        sensor = self._visibility_sensor()
+        if sensor is None:
+            return 1.0
+        if self.sensor is None:
+            sensor = dataclasses.replace(
+                sensor,
+                horizontal_fov_deg=max(sensor.horizontal_fov_deg, OBSERVED_FOV_FLOOR_DEG),
+            )
+        return visible_volume(sensor, self._height_band.height())
 
     def _confirm(self, frame: int, T: np.ndarray, changed: set[int]) -> list[int]:
         """The confirmation rule of ``landmarks.rule`` (DESIGN.md §2.7 as

@@ -207,9 +207,17 @@ def test_update_is_forced_by_a_revisit_or_many_pending_factors() -> None:
     # from frame 4 to 30 that is 0.039, 1.3 times the detection's variance
     frames = _still_frames(40, {0, 1, 2, 3, 4, 30})
     classes = ("chair", "table")
+    # the count rule keeps the object seen five times then missed 25 times as a landmark to
+    # revisit; the existence rule (docs/design-existence.md) rightly discards it on a robot
+    # that looks at it all along
+    count = {"landmarks.rule": "count"}
     for ratio, expected in ((1.0, [30]), (1.25, [30]), (0, []), (1.4, [])):
         cfg = build_config(
-            overrides={"backend.update_every": 1000, "backend.update_on_revisit": ratio}
+            overrides={
+                "backend.update_every": 1000,
+                "backend.update_on_revisit": ratio,
+                **count,
+            }
         )
         assert _steps_with_update(Estimator(cfg, classes), frames) == expected, ratio
     cfg = build_config(overrides={"backend.update_every": 1000, "backend.update_max_pending": 10})
