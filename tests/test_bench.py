@@ -143,7 +143,10 @@ def test_overrides_equal_to_defaults_are_dropped_and_unknown_keys_rejected() -> 
         normalize_overrides({"frontend.no_such": 1})
     labels = [label for label, _ in ablation_variants()]
     assert labels[0].startswith("full") and "no tempering" in labels
-    assert len(labels) == 5  # full, no tempering, no CRP, the two non-default backend modes
+    # full, no tempering, no CRP, the count rule, the two non-default backend modes
+    assert len(labels) == 6
+    variants = dict(ablation_variants())
+    assert variants["count rule (DESIGN §2.7 old)"] == (("landmarks.rule", "count"),)
 
 
 def test_quick_suite_plan() -> None:
