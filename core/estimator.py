@@ -48,8 +48,11 @@ from .types import (
     Candidate,
     Decision,
     Detection,
+    ExistenceStatistics,
+    ExistenceUpdate,
     Frame,
     LandmarkState,
+    LandmarkStatus,
     Odometry,
     RunSummary,
     SensorModel,
@@ -304,6 +307,7 @@ class Estimator:
         doomed = self._confirm(frame.index, T_pred, changed)
         merged = self._merge(changed)
         removed, rejected = self._expire(frame.index, T_pred, doomed)
+        existence, statistics = self._existence_changes(removed)
         removed = lc_removed + merged + removed
         t1 = time.perf_counter()
 
@@ -341,6 +345,34 @@ class Estimator:
             skipped_detections=frame.skipped_detections,
             backend_recoveries=self.backend.recoveries,
             rejected=tuple(rejected),
+            existence=existence,
+            sensor_statistics=statistics,
+        )
+
+    def _existence_changes(
+        self, removed: Sequence[int]
+    ) -> tuple[tuple[ExistenceUpdate, ...], ExistenceStatistics | None]:
+        """The step's existence changes and the statistics learned so far, for the step's
+        result (docs/design-existence.md; nothing under ``landmarks.rule = count``). A
+        landmark that fell to ``p_discard`` but was merged before the discard is reported as
+        tentative."""
+        if not self._existence:
+            return (), None
+        updates = self.map.take_existence_updates()
+        gone = set(removed)
+        updates = [
+            u._replace(status=LandmarkStatus.TENTATIVE)
+            if u.status is LandmarkStatus.DISCARDED and u.landmark not in gone
+            else u
+            for u in updates
+        ]
+        st = self.sensor_stats
+        return tuple(updates), ExistenceStatistics(
+            st.p_detect_global(),
+            st.p_detect(),
+            st.clutter_rate(),
+            st.birth_rate(),
+            st.birth_log_odds(),
         )
 
     # ------------------------------------------------------------------ noise calibration

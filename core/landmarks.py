@@ -18,7 +18,13 @@ import numpy as np
 
 from .existence import ConfirmationRule, SensorStatistics, frame_log_likelihood_ratio
 from .gating import SpatialIndex
-from .types import LandmarkState, LandmarkStatus, SensorModel
+from .types import (
+    ExistenceEvent,
+    ExistenceUpdate,
+    LandmarkState,
+    LandmarkStatus,
+    SensorModel,
+)
 
 
 class LandmarkError(ValueError):
@@ -72,8 +78,9 @@ class LandmarkMap:
         self.misses = np.zeros(cap, dtype=np.int64)
         self.sightings = np.zeros(cap, dtype=np.int64)  # frames it was the dominant association
         self.hit_evidence = np.zeros(cap)  # sum of the hits' log-likelihood ratios
-        # per tentative landmark: (frame, log-odds after the frame) while it is tentative
-        self.existence_history: dict[int, list[tuple[int, float]]] = {}
+        # the existence changes of the frame in progress (drained by take_existence_updates)
+        self._updates: list[ExistenceUpdate] = []
+        self._frame = 0
         self._frame_hits: dict[int, list[tuple[float, float, int]]] = {}
         self.detections: list[list[tuple[int, int, float]]] = []
         self.index = SpatialIndex()
@@ -172,7 +179,12 @@ class LandmarkMap:
         if self.status[j] == TENTATIVE:
             self._tentative.add(j)
             if self.rule is ConfirmationRule.EXISTENCE:
-                self.existence_history[j] = [(frame, float(log_odds))]
+                self._updates.append(
+                    ExistenceUpdate(
+                        frame, j, ExistenceEvent.BIRTH, log_odds, log_odds, 1.0,
+                        LandmarkStatus.TENTATIVE,
+                    )
+                )  # fmt: skip
         self._max_eig = max(self._max_eig, float(np.linalg.eigvalsh(Rw)[-1]))
         self.index.set(j, zw)
         return j
@@ -297,6 +309,7 @@ class LandmarkMap:
         ``P_D`` statistics (frames after their confirmation only). Returns the ids confirmed
         now and the tentative ids at or below ``log_odds_discard`` (the caller discards them)."""
         hits, self._frame_hits = self._frame_hits, {}
+        self._frame = frame
         R, t = T_world_body[:3, :3], T_world_body[:3, 3]
         p_d = stats.p_detect()
         cls = np.argmax(self.a[: self.size], axis=1) if self.size else np.zeros(0, np.int64)
@@ -314,8 +327,11 @@ class LandmarkMap:
                 self.visible_frames[ids] += vis.astype(np.int64)
                 hit = np.fromiter((int(j) in hits for j in ids), dtype=bool, count=len(ids))
                 miss = ids[vis & ~hit]
-                self.log_odds[miss] += np.log1p(-p_d[cls[miss]])
+                miss_inc = np.log1p(-p_d[cls[miss]])
+                self.log_odds[miss] += miss_inc
                 self.misses[miss] += 1
+                change = dict(zip(miss.tolist(), miss_inc.tolist(), strict=True))
+                weight: dict[int, float] = {}
                 for j in ids[hit].tolist():
                     w, ll, pc = (np.asarray(v) for v in zip(*hits[j], strict=True))
                     pd = float(p_d[cls[j]])
@@ -323,14 +339,30 @@ class LandmarkMap:
                     self.log_odds[j] += inc
                     self.sightings[j] += int(w.max() >= 0.5)
                     self.hit_evidence[j] += inc - (1.0 - min(1.0, float(w.sum()))) * math.log1p(-pd)
+                    change[j] = inc
+                    weight[j] = min(1.0, float(w.sum()))
                 for j in ids[vis | hit].tolist():
                     lo = float(self.log_odds[j])
-                    self.existence_history.setdefault(j, []).append((frame, lo))
+                    status = LandmarkStatus.TENTATIVE
                     if lo >= self.log_odds_confirm and self.sightings[j] >= self.min_sightings:
                         self._confirm(j, frame)
                         confirmed.append(j)
+                        status = LandmarkStatus.CONFIRMED
                     elif lo <= self.log_odds_discard:
                         doomed.append(j)
+                        status = LandmarkStatus.DISCARDED
+                    w_j = weight.get(j)
+                    self._updates.append(
+                        ExistenceUpdate(
+                            frame,
+                            j,
+                            ExistenceEvent.MISS if w_j is None else ExistenceEvent.SIGHTING,
+                            change[j],
+                            lo,
+                            0.0 if w_j is None else w_j,
+                            status,
+                        )
+                    )
         self._detection_statistics(frame, R, t, sensor, stats, hits, cls)
         return confirmed, doomed
 
@@ -363,6 +395,12 @@ class LandmarkMap:
         )
         stats.add_visible(cls[ids], w)
 
+    def take_existence_updates(self) -> list[ExistenceUpdate]:
+        """The existence changes since the last call (births, sightings, misses, merges; rule =
+        existence), in the order they happened."""
+        out, self._updates = self._updates, []
+        return out
+
     def _confirm(self, j: int, frame: int) -> None:
         self.status[j] = CONFIRMED
         self.confirmed_at[j] = frame
@@ -384,6 +422,7 @@ class LandmarkMap:
         self.detections[into].extend(self.detections[j])
         # existence: the evidence of j's sightings joins into's (the prior and the misses
         # counted once: the two were never seen in the same frame, docs/design-existence.md §4)
+        was_tentative = self.status[into] == TENTATIVE
         self.log_odds[into] += self.hit_evidence[j]
         self.hit_evidence[into] += self.hit_evidence[j]
         self.sightings[into] += self.sightings[j]
@@ -396,6 +435,19 @@ class LandmarkMap:
             )
         if self.status[into] == TENTATIVE and (self.status[j] == CONFIRMED or ready):
             self._confirm(into, int(self.last_seen[into]))
+        if self.rule is ConfirmationRule.EXISTENCE and was_tentative:
+            self._updates.append(
+                ExistenceUpdate(
+                    self._frame,
+                    into,
+                    ExistenceEvent.MERGE,
+                    float(self.hit_evidence[j]),
+                    float(self.log_odds[into]),
+                    float(self.sightings[j]),
+                    _STATUS[int(self.status[into])],
+                    j,
+                )
+            )
         pending = self._frame_hits.pop(j, None)
         if pending:
             self._frame_hits.setdefault(into, []).extend(pending)

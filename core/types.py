@@ -10,6 +10,7 @@ points into the world). Covariances of poses are 6x6 in GTSAM's tangent order
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol, runtime_checkable
@@ -354,6 +355,50 @@ class LandmarkState(NamedTuple):
         return self.class_counts / self.class_counts.sum()
 
 
+class ExistenceEvent(enum.Enum):
+    """What moved a tentative landmark's existence log-odds (docs/design-existence.md §2-§4)."""
+
+    BIRTH = "birth"  # the prior log(lambda_b / lambda_c)
+    SIGHTING = "sighting"  # detections went to it in a frame where it was predicted visible
+    MISS = "miss"  # predicted visible, no detection: log(1 - P_D)
+    MERGE = "merge"  # another landmark's sighting evidence joined it
+
+
+class ExistenceUpdate(NamedTuple):
+    """One change of a tentative landmark's existence (docs/design-existence.md): in
+    ``frame``, ``event`` added ``delta`` to the log-odds, leaving ``log_odds``; ``weight`` is the
+    summed association weight of the frame's detections (at most 1; 0 for a miss, the merged
+    landmark's sightings for a merge); ``status`` is the landmark's status after it (confirmed:
+    this update confirmed it; discarded: it fell to ``p_discard``); ``merged_from`` the id that
+    was merged in (``MERGE`` only)."""
+
+    frame: int
+    landmark: int
+    event: ExistenceEvent
+    delta: float
+    log_odds: float
+    weight: float
+    status: LandmarkStatus
+    merged_from: int | None = None
+
+    @property
+    def probability(self) -> float:
+        """``P(exists) = 1 / (1 + exp(-log_odds))``."""
+        return 1.0 / (1.0 + math.exp(-min(max(self.log_odds, -700.0), 700.0)))
+
+
+class ExistenceStatistics(NamedTuple):
+    """The sensor statistics the existence rule had learned after a frame
+    (docs/design-existence.md §5): ``p_detect`` (global) and ``p_detect_by_class`` (K,), the
+    clutter detections and new landmarks per frame, the birth prior's log-odds."""
+
+    p_detect: float
+    p_detect_by_class: np.ndarray
+    clutter_per_frame: float
+    births_per_frame: float
+    birth_log_odds: float
+
+
 @dataclass(frozen=True)
 class Timings:
     """Per-step wall-clock costs in milliseconds."""
@@ -385,6 +430,10 @@ class StepResult:
     backend_recoveries: int = 0
     rejected: tuple[tuple[int, int], ...] = field(default_factory=tuple)
     """(frame, index) of earlier detections whose landmark was discarded in this step."""
+    existence: tuple[ExistenceUpdate, ...] = ()
+    """The step's changes of tentative landmarks' existence (``landmarks.rule = existence``)."""
+    sensor_statistics: ExistenceStatistics | None = None
+    """The learned ``P_D``, clutter and birth rates after the step (rule = existence)."""
 
 
 class Sink(Protocol):

@@ -87,6 +87,9 @@ from bpda_slam.core.types import (
     Dataset,
     Decision,
     Detection,
+    ExistenceEvent,
+    ExistenceStatistics,
+    ExistenceUpdate,
     Frame,
     GroundTruthLandmark,
     LandmarkState,
@@ -113,6 +116,7 @@ __all__ = [
     "DEFAULT_CHUNK_SIZE",
     "DEFAULT_POSE_TOLERANCE",
     "DEFAULT_SNAPSHOT_EVERY",
+    "EXISTENCE_TOPIC",
     "FOXGLOVE_SCHEMAS",
     "JSON_SCHEMAS",
     "LANDMARKS_TOPIC",
@@ -127,6 +131,7 @@ __all__ = [
     "TRAJECTORY_CONVERGED_TOPIC",
     "TRAJECTORY_TOPIC",
     "ConvergedResult",
+    "ExistenceLog",
     "FrameState",
     "LandmarkSet",
     "RunLog",
@@ -144,6 +149,7 @@ LANDMARKS_TOPIC: Final = "/bpda/landmarks"
 POSES_TOPIC: Final = "/bpda/poses"
 TIMINGS_TOPIC: Final = "/bpda/timings"
 CONVERGED_TOPIC: Final = "/bpda/converged"
+EXISTENCE_TOPIC: Final = "/bpda/existence"
 SCENE_TOPIC: Final = "/bpda/scene"
 SCENE_CONVERGED_TOPIC: Final = "/bpda/scene_converged"
 TF_TOPIC: Final = "/tf"
@@ -156,6 +162,7 @@ JSON_SCHEMAS: Final[dict[str, str]] = {
     POSES_TOPIC: "bpda.PoseUpdates",
     TIMINGS_TOPIC: "bpda.Timings",
     CONVERGED_TOPIC: "bpda.Converged",
+    EXISTENCE_TOPIC: "bpda.Existence",
 }
 """The run's JSON channels and their published schema (``datasets/schemas/<name>.json``)."""
 FOXGLOVE_SCHEMAS: Final[dict[str, str]] = {
@@ -768,6 +775,62 @@ def _records_json(frame: int, stamp: float, records: Sequence[AssociationRecord]
     return _dumps({"frame": frame, "stamp": stamp, "records": out})
 
 
+def _existence_json(
+    frame: int, stamp: float, updates: Sequence[ExistenceUpdate], st: ExistenceStatistics
+) -> bytes:
+    """A ``/bpda/existence`` message (schema ``bpda.Existence``)."""
+    rows = []
+    for u in updates:
+        row: dict[str, Any] = {
+            "landmark": int(u.landmark),
+            "event": u.event.value,
+            "delta": _g7(float(u.delta)),
+            "log_odds": _g7(float(u.log_odds)),
+            "weight": _g7(float(u.weight)),
+            "status": u.status.value,
+        }
+        if u.merged_from is not None:
+            row["merged_from"] = int(u.merged_from)
+        rows.append(row)
+    return _dumps(
+        {
+            "frame": frame,
+            "stamp": stamp,
+            "p_detect": float(st.p_detect),
+            "p_detect_by_class": _g7s(np.asarray(st.p_detect_by_class, dtype=float).tolist()),
+            "clutter_per_frame": float(st.clutter_per_frame),
+            "births_per_frame": float(st.births_per_frame),
+            "birth_log_odds": float(st.birth_log_odds),
+            "updates": rows,
+        }
+    )
+
+
+def _existence_of(frame: int, msg: dict[str, Any]) -> ExistenceLog:
+    """The inverse of :func:`_existence_json`."""
+    st = ExistenceStatistics(
+        float(msg["p_detect"]),
+        np.asarray(msg["p_detect_by_class"], dtype=float),
+        float(msg["clutter_per_frame"]),
+        float(msg["births_per_frame"]),
+        float(msg["birth_log_odds"]),
+    )
+    updates = tuple(
+        ExistenceUpdate(
+            frame,
+            int(u["landmark"]),
+            ExistenceEvent(u["event"]),
+            float(u["delta"]),
+            float(u["log_odds"]),
+            float(u["weight"]),
+            LandmarkStatus(u["status"]),
+            u.get("merged_from"),
+        )
+        for u in msg["updates"]
+    )
+    return ExistenceLog(updates, st)
+
+
 def _landmark_rows(states: Sequence[LandmarkState]) -> list[dict[str, Any]]:
     """JSON objects of landmark states."""
     return [
@@ -1014,6 +1077,13 @@ class _LogEncoder:
         if t % self.snapshot_every == 0:
             self._snapshot(t, ns)
         self._counts["rejected_later"] += len(result.rejected)
+        if result.sensor_statistics is not None:
+            self._add(
+                EXISTENCE_TOPIC,
+                _existence_json(t, stamp, result.existence, result.sensor_statistics),
+                ns,
+                t,
+            )
         self._add(
             TIMINGS_TOPIC,
             _dumps(
@@ -1423,6 +1493,8 @@ def _pack_step(r: StepResult, f: Frame) -> tuple[Any, ...]:
         [d.class_probs for d in dets],
         f.T_world_body_gt,
         f.skipped_detections,
+        [tuple(u) for u in r.existence],
+        None if r.sensor_statistics is None else tuple(r.sensor_statistics),
     )
 
 
@@ -1435,6 +1507,7 @@ def _unpack_step(p: tuple[Any, ...]) -> tuple[StepResult, Frame]:
         frame_no, stamp, T, rec_rows, rec_pos, cand_rows, lm_rows, lm_mean, lm_cov, lm_counts,
         removed, changed_frames, changed_poses, timings, skipped, recoveries, rejected,
         f_index, f_stamp, odom_T, odom_cov, det_rows, det_pos, det_cov, det_probs, gt, f_skipped,
+        existence_rows, statistics,
     ) = p  # fmt: skip
     cands = [Candidate(*row) for row in cand_rows]
     records = []
@@ -1476,6 +1549,8 @@ def _unpack_step(p: tuple[Any, ...]) -> tuple[StepResult, Frame]:
         skipped_detections=skipped,
         backend_recoveries=recoveries,
         rejected=rejected,
+        existence=tuple(ExistenceUpdate(*row) for row in existence_rows),
+        sensor_statistics=None if statistics is None else ExistenceStatistics(*statistics),
     )
     detections = []
     for i, ((score, gt_lm, has_gt), probs) in enumerate(zip(det_rows, det_probs, strict=True)):
@@ -1808,6 +1883,15 @@ class LandmarkSet(Mapping[int, LandmarkState]):
 
 
 @dataclass(frozen=True)
+class ExistenceLog:
+    """One frame of ``/bpda/existence`` (docs/design-existence.md): the existence changes of
+    tentative landmarks in that frame and the sensor statistics learned after it."""
+
+    updates: tuple[ExistenceUpdate, ...]
+    statistics: ExistenceStatistics
+
+
+@dataclass(frozen=True)
 class FrameState:
     """What the estimator believed at ``frame`` (DESIGN.md §6 "A reader gives random access by
     frame"), reconstructed from a run log by :meth:`RunLog.state_at`.
@@ -1917,6 +2001,7 @@ class _Index:
         self.chunks: list[_ChunkSource] = []
         self.detections: dict[int, _Loc] = {}
         self.records: dict[int, _Loc] = {}
+        self.existence: dict[int, _Loc] = {}
         self.gt_poses: dict[int, np.ndarray] = {}
         self.gt_landmarks: tuple[GroundTruthLandmark, ...] | None = None
         self.gt_landmark_msg: bytes | None = None
@@ -2108,6 +2193,8 @@ class _Scanner:
                 ix.records[self._on_records(data[dstart:end])] = loc
             elif topic == TRAJECTORY_TOPIC:
                 ix.snapshots[seq] = loc
+            elif topic == EXISTENCE_TOPIC:
+                ix.existence[seq] = loc
             else:
                 ix.converged_traj = loc
             return
@@ -2272,7 +2359,13 @@ _TEMPERED_RE: Final = re.compile(rb'"tempered"\s*:\s*true')
 _NEW_RE: Final = re.compile(rb'"decision"\s*:\s*"new"')
 
 _LOCATED: Final = frozenset(
-    {DETECTIONS_TOPIC, ASSOCIATIONS_TOPIC, TRAJECTORY_TOPIC, TRAJECTORY_CONVERGED_TOPIC}
+    {
+        DETECTIONS_TOPIC,
+        ASSOCIATIONS_TOPIC,
+        TRAJECTORY_TOPIC,
+        TRAJECTORY_CONVERGED_TOPIC,
+        EXISTENCE_TOPIC,
+    }
 )
 _DECODED: Final = {
     POSES_TOPIC: _Scanner._on_poses,
@@ -2489,9 +2582,7 @@ class RunLog:
                 f"{label}: truncated or damaged at byte offset {offset} of {ix.size} ({cause}); "
                 f"{n} complete frames (0..{n - 1}){rec}"
             )
-            self.status = FileStatus.stopped(
-                n, cut, offset, ix.size, cause, expected, ix.recovered
-            )
+            self.status = FileStatus.stopped(n, cut, offset, ix.size, cause, expected, ix.recovered)
         self._build_frames()
         self._build_poses()
         self._build_landmarks()
@@ -2792,6 +2883,15 @@ class RunLog:
             return ()
         msg = json.loads(self._data(loc))
         return tuple(_record(t, r) for r in msg["records"])
+
+    def existence_at(self, frame: int) -> ExistenceLog | None:
+        """The frame's existence changes and learned sensor statistics
+        (docs/design-existence.md), or ``None`` (a run under ``landmarks.rule = count``)."""
+        t = self._check_frame(frame)
+        loc = self._ix.existence.get(t)
+        if loc is None:
+            return None
+        return _existence_of(t, json.loads(self._data(loc)))
 
     def state_at(self, frame: int) -> FrameState:
         """Everything the estimator held at ``frame`` (see :class:`FrameState`)."""

@@ -22,7 +22,7 @@ from bpda_slam.core.existence import (
     visible_volume,
 )
 from bpda_slam.core.landmarks import CONFIRMED, DISCARDED, TENTATIVE, LandmarkMap
-from bpda_slam.core.types import SensorModel
+from bpda_slam.core.types import ExistenceEvent, LandmarkStatus, SensorModel
 from bpda_slam.datasets.registry import open_dataset
 
 # A detection's log-likelihood under its landmark and the log clutter density it is compared
@@ -246,3 +246,58 @@ def test_existence_keeps_phantoms_out_where_the_count_rule_does_not() -> None:
     assert new["landmark_precision"] >= old["landmark_precision"] - 1e-9, (new, old)
     assert new["landmark_f1"] >= old["landmark_f1"] - 1e-9, (new, old)
     assert new["duplicate_landmarks"] <= old["duplicate_landmarks"]
+
+
+def test_step_results_explain_every_confirmation_and_discard() -> None:
+    """Every tentative landmark's existence changes come with the step (StepResult.existence):
+    they start at its birth prior, add up to its log-odds, and the update that confirmed it
+    is at or above logit(p_confirm), the one that discarded it (the id removed in that step)
+    at or below logit(p_discard); the count rule reports none."""
+    ds = open_dataset("sim:phantoms?frames=150&seed=2")
+    cfg = build_config()
+    lm = cfg.landmarks
+    est = Estimator(cfg, ds.class_names, ds.sensor)
+    by_lm: dict[int, list] = {}
+    confirmed_at: dict[int, int] = {}
+    discarded_at: dict[int, int] = {}
+    stats = []
+    for frame in ds:
+        res = est.step(frame)
+        stats.append(res.sensor_statistics)
+        for u in res.existence:
+            assert u.frame == frame.index
+            by_lm.setdefault(u.landmark, []).append(u)
+        for st in res.landmarks_changed:
+            if st.status is LandmarkStatus.CONFIRMED and st.id not in confirmed_at:
+                confirmed_at[st.id] = frame.index
+        for j in res.landmarks_removed:
+            if j in by_lm and by_lm[j][-1].status is LandmarkStatus.DISCARDED:
+                discarded_at[j] = frame.index
+    assert len(confirmed_at) > 20 and len(discarded_at) > 20
+    for j, ups in by_lm.items():
+        assert ups[0].event is ExistenceEvent.BIRTH and ups[0].delta == ups[0].log_odds
+        total = np.cumsum([u.delta for u in ups])
+        np.testing.assert_allclose(total, [u.log_odds for u in ups], rtol=1e-9, atol=1e-9)
+        assert all(u.status is LandmarkStatus.TENTATIVE for u in ups[:-1]), j
+        assert math.isclose(ups[-1].log_odds, float(est.map.log_odds[j]), abs_tol=1e-9)
+        misses = [u for u in ups if u.event is ExistenceEvent.MISS]
+        assert all(u.delta < 0 and u.weight == 0.0 for u in misses)
+        last = ups[-1]
+        if last.status is LandmarkStatus.CONFIRMED:
+            assert confirmed_at.get(j) == last.frame
+            assert last.log_odds >= logit(lm.p_confirm) - 1e-12
+            sightings = sum(u.event is not ExistenceEvent.MISS for u in ups)
+            assert sightings >= lm.min_sightings
+        elif last.status is LandmarkStatus.DISCARDED:
+            assert discarded_at.get(j) == last.frame
+            assert last.log_odds <= logit(lm.p_discard) + 1e-12
+    # every confirmation of a landmark born tentative is explained by one of its updates
+    born_tentative = {j for j, ups in by_lm.items()}
+    for j, t in confirmed_at.items():
+        if j in born_tentative:
+            assert by_lm[j][-1].status is LandmarkStatus.CONFIRMED and by_lm[j][-1].frame == t
+    assert all(s is not None and 0.0 < s.p_detect < 1.0 for s in stats)
+    assert stats[-1].p_detect_by_class.shape == (len(ds.class_names),)
+    count = Estimator(build_config(overrides=["landmarks.rule=count"]), ds.class_names, ds.sensor)
+    res = [count.step(f) for f in list(ds)[:30]]
+    assert all(r.existence == () and r.sensor_statistics is None for r in res)

@@ -328,6 +328,37 @@ def test_converged_result(logged: Logged, log: rl.RunLog) -> None:
     assert_same_landmarks(conv.landmarks, {lm.id: lm for lm in summary.landmarks})
 
 
+def test_existence_channel_holds_every_step_s_changes(logged: Logged, log: rl.RunLog) -> None:
+    """``/bpda/existence`` (docs/design-existence.md): per frame the learned sensor
+    statistics and every existence change of the step, as the estimator reported them."""
+    changes = 0
+    for t, res in enumerate(logged.recorder.results):
+        got = log.existence_at(t)
+        assert got is not None and res.sensor_statistics is not None
+        want = res.sensor_statistics
+        assert math.isclose(got.statistics.p_detect, want.p_detect, rel_tol=1e-12)
+        assert math.isclose(got.statistics.clutter_per_frame, want.clutter_per_frame)
+        assert math.isclose(got.statistics.birth_log_odds, want.birth_log_odds)
+        np.testing.assert_allclose(
+            got.statistics.p_detect_by_class, want.p_detect_by_class, rtol=1e-6
+        )
+        assert len(got.updates) == len(res.existence)
+        for g, w in zip(got.updates, res.existence, strict=True):
+            assert (g.frame, g.landmark, g.event, g.status, g.merged_from) == (
+                w.frame,
+                w.landmark,
+                w.event,
+                w.status,
+                w.merged_from,
+            )
+            for name in ("delta", "log_odds", "weight"):
+                assert math.isclose(getattr(g, name), getattr(w, name), rel_tol=1e-6), name
+        changes += len(res.existence)
+    assert changes > 100
+    decided = {u.status for r in logged.recorder.results for u in r.existence}
+    assert LandmarkStatus.CONFIRMED in decided
+
+
 def test_json_channels_follow_their_published_schemas(logged: Logged) -> None:
     validators = {
         name: Draft202012Validator(json.loads((SCHEMA_DIR / f"{name}.json").read_bytes()))
@@ -356,6 +387,7 @@ def test_json_channels_follow_their_published_schemas(logged: Logged) -> None:
         "/bpda/landmarks": n,
         "/bpda/poses": n,
         "/bpda/timings": n,
+        "/bpda/existence": n,
         "/bpda/converged": 1,
     }
 
