@@ -27,6 +27,7 @@ from bpda_slam.core.types import (
     AssociationRecord,
     Candidate,
     Decision,
+    ExistenceEvent,
     LandmarkState,
     LandmarkStatus,
 )
@@ -35,7 +36,13 @@ from bpda_slam.datasets.registry import open_dataset
 from bpda_slam.datasets.runlog import RunLogWriter
 from bpda_slam.viewer.app import ViewerHandle, serve_demo, serve_log
 from bpda_slam.viewer.evaluation import compute_run_metrics
-from bpda_slam.viewer.inspector import association_html, judge, landmark_html
+from bpda_slam.viewer.inspector import (
+    association_html,
+    existence_html,
+    judge,
+    landmark_html,
+    statistics_html,
+)
 from bpda_slam.viewer.model import (
     DEFAULT_POSITION_TOLERANCE,
     DeltaEncoder,
@@ -269,6 +276,9 @@ def test_packed_deltas_unpack_to_the_same_steps(run: dict[str, Any]) -> None:
         r.landmark is None for d in deltas for r in d.associations
     )
     assert any(len(r.candidates) > 2 for d in deltas for r in d.associations)
+    events = {u.event for d in deltas for u in d.existence}
+    assert {ExistenceEvent.BIRTH, ExistenceEvent.SIGHTING, ExistenceEvent.MISS} <= events
+    assert all(d.sensor_statistics is not None for d in deltas)
     back: list[Any] = []
     for batch in (deltas[:1], deltas[1:7], deltas[7:]):
         back += unpack_deltas(pickle.loads(pickle.dumps(pack_deltas(batch))))
@@ -463,6 +473,57 @@ def test_inspector_html(log_model: LogRun) -> None:
         assert word in legend
 
 
+def test_existence_in_the_models_and_the_landmark_inspector(
+    run: dict[str, Any], log_model: LogRun
+) -> None:
+    """Each tentative landmark's existence over time (docs/design-existence.md) reaches the
+    viewer's index alike from the live run and from the log; the landmark inspector says at
+    which frame and why it was confirmed or discarded, and the frame at which that shows in
+    the landmark set is that frame; the learned statistics come per frame."""
+    live: LiveRun = run["live"]
+    a, b = live.index, log_model.index
+    assert sorted(a.existence) == sorted(b.existence) and len(a.existence) > 10
+    for j, ups in a.existence.items():
+        assert [(u.frame, u.event, u.status) for u in ups] == [
+            (u.frame, u.event, u.status) for u in b.existence[j]
+        ]
+        np.testing.assert_allclose(
+            [u.log_odds for u in ups], [u.log_odds for u in b.existence[j]], rtol=1e-6
+        )
+    n = live.num_frames()
+    assert a.statistics_frames == b.statistics_frames == list(range(n))
+    assert a.statistics_at(-1) is None and a.statistics_at(n - 1) is a.statistics[-1]
+    cfg = Config().landmarks
+    decided = {LandmarkStatus.CONFIRMED: 0, LandmarkStatus.DISCARDED: 0}
+    for j, ups in b.existence.items():
+        last = ups[-1]
+        if last.status not in decided:
+            continue
+        decided[last.status] += 1
+        f = last.frame
+        before, at = log_model.frame_view(f - 1).landmarks, log_model.frame_view(f).landmarks
+        assert j in before and before[j].status is LandmarkStatus.TENTATIVE
+        html = existence_html(
+            b.existence_of(j, f), f, cfg.p_confirm, cfg.p_discard, cfg.min_sightings
+        )
+        assert 'id="bpda-existence"' in html and 'id="bpda-existence-plot"' in html
+        if last.status is LandmarkStatus.CONFIRMED:
+            assert at[j].status is LandmarkStatus.CONFIRMED
+            assert f"confirmed at frame {f}" in html and "p_confirm" in html
+        else:
+            assert j not in at
+            assert f"discarded at frame {f}" in html and "p_discard" in html
+        # one frame earlier it was still undecided
+        early = existence_html(b.existence_of(j, f - 1), f - 1, cfg.p_confirm, cfg.p_discard)
+        assert early == "" or f"tentative at frame {f - 1}" in early
+        misses = sum(u.event is ExistenceEvent.MISS for u in ups)
+        assert f"{misses} misses" in html
+    assert decided[LandmarkStatus.CONFIRMED] > 5
+    stats = statistics_html(b.statistics_at(n - 1), log_model.class_names)
+    assert "learned P_D" in stats and "clutter" in stats
+    assert statistics_html(None, log_model.class_names) == ""
+
+
 def test_toggles_and_config_keys(log_model: LogRun) -> None:
     base = Toggles.from_config(log_model.config)
     assert base == Toggles(True, "coupled", "bpda-gmm", 1.0)
@@ -564,6 +625,9 @@ def test_click_detection_and_landmark(viewer: ViewerHandle, log_model: LogRun) -
         c.click_node("/estimate/landmarks", 0, ray_origin=far)
         html = c.html_containing(f"Landmark L{ids[0]}")
         assert "class distribution" in html and "built by" in html
+        if log_model.index.existence_of(int(ids[0]), frame):  # born tentative
+            assert 'id="bpda-existence"' in html and "P(exists)" in html
+        c.html_containing("learned P_D")  # the readout shows the learned statistics
         assert s.landmark == int(ids[0])
         assert "/selection/builders" in c.scene  # lines to the detections that built it
         # a click on a landmark whose ellipsoid holds a detection near the ray picks it

@@ -41,8 +41,10 @@ from .inspector import (
     ambiguous_option,
     association_html,
     detection_option,
+    existence_html,
     judge,
     landmark_html,
+    statistics_html,
 )
 from .model import (
     DatasetInputs,
@@ -594,14 +596,32 @@ class ClientSession:
                     contrib,
                     view.shown,
                     model.index.identity(self.landmark),
+                    existence=self._existence(self.landmark, view.shown),
                 )
                 self.assoc_html.content = EMPTY_ASSOCIATION
                 return
             self.landmark_html.content = (
                 f'<div id="bpda-landmark" style="font-size:0.85em">Landmark L{self.landmark} '
-                f"does not exist at frame {view.shown}.</div>"
+                f"does not exist at frame {view.shown}."
+                f"{self._existence(self.landmark, view.shown)}</div>"
             )
         self.layers.clear_selection()
+
+    def _existence(self, landmark: int, frame: int) -> str:
+        """The landmark inspector's existence section (docs/design-existence.md) with the
+        run's thresholds (its resolved configuration, else the defaults)."""
+        model = self.variant.model
+        lm = Config().landmarks
+        cfg = model.config.get("landmarks") if isinstance(model.config, dict) else None
+        if isinstance(cfg, dict):
+            p_confirm = float(cfg.get("p_confirm", lm.p_confirm))
+            p_discard = float(cfg.get("p_discard", lm.p_discard))
+            sightings = int(cfg.get("min_sightings", lm.min_sightings))
+        else:
+            p_confirm, p_discard, sightings = lm.p_confirm, lm.p_discard, lm.min_sightings
+        return existence_html(
+            model.index.existence_of(landmark, frame), frame, p_confirm, p_discard, sightings
+        )
 
     def _readout(self, view: FrameView | None, note: str = "") -> str:
         model = self.variant.model
@@ -625,6 +645,9 @@ class ClientSession:
                 extra.append(f"{fp} false positive{'s' if fp > 1 else ''}")
             parts.append(det + (f" ({', '.join(extra)})" if extra else ""))
             parts.append(f"landmarks: {conf} confirmed, {tent} tentative")
+            learned = statistics_html(model.index.statistics_at(view.shown), model.class_names)
+            if learned:
+                parts.append(learned)
             if view.T_world_body_gt is not None:
                 err = float(np.linalg.norm(view.T_world_body[:3, 3] - view.T_world_body_gt[:3, 3]))
                 parts.append(f"position error {err:.3f} m")

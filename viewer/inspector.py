@@ -2,8 +2,8 @@
 landmark, as HTML for the GUI panel, plus the ground-truth verdict on a decision.
 
 Everything here is a pure function of records and states, so it is tested without a browser.
-Element ids (``bpda-assoc``, ``bpda-assoc-table``, ``bpda-verdict``, ``bpda-landmark``) let
-tests and users find the tables in the page.
+Element ids (``bpda-assoc``, ``bpda-assoc-table``, ``bpda-verdict``, ``bpda-landmark``,
+``bpda-existence``, ``bpda-sensor-stats``) let tests and users find the tables in the page.
 """
 
 from __future__ import annotations
@@ -15,7 +15,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bpda_slam.core.types import AssociationRecord, Decision, Detection, LandmarkState
+from bpda_slam.core.types import (
+    AssociationRecord,
+    Decision,
+    Detection,
+    ExistenceEvent,
+    ExistenceStatistics,
+    ExistenceUpdate,
+    LandmarkState,
+    LandmarkStatus,
+)
 
 from .model import Contribution, RunIndex
 from .scene import DECISION_COLORS, DECISION_LABELS, class_color, decision_kind
@@ -201,9 +210,11 @@ def landmark_html(
     frame: int,
     identity: tuple[int | None, float] | None = None,
     max_rows: int = 12,
+    existence: str = "",
 ) -> str:
-    """One landmark: status, count, class distribution, covariance, and the detections that
-    built it up to ``frame``."""
+    """One landmark: status, count, class distribution, covariance, the detections that
+    built it up to ``frame`` and, under the existence rule, ``existence``
+    (:func:`existence_html`: why it was confirmed or discarded)."""
     probs = np.asarray(state.class_probs, dtype=float)
     order = np.argsort(-probs)[:5]
     cls_rows = "".join(
@@ -237,7 +248,7 @@ def landmark_html(
         f'<div id="bpda-landmark" style="font-size:0.85em;line-height:1.45">'
         f'<div style="font-weight:600">Landmark L{state.id} · {state.status.value}</div>'
         f"<div>created at frame {state.created_frame} · last seen {state.last_seen_frame} · "
-        f"soft count n = {state.count:.2f}</div>{ident}"
+        f"soft count n = {state.count:.2f}</div>{ident}{existence}"
         f"<div style='margin-top:4px'><b>class distribution</b></div>{cls_rows}"
         f"<div style='margin-top:4px'><b>mean</b> ({', '.join(f'{v:.2f}' for v in state.mean)})"
         f" m · <b>σ</b> {', '.join(f'{v:.3f}' for v in sig)} m</div>"
@@ -247,6 +258,123 @@ def landmark_html(
         '<table style="width:100%;font-size:0.82em;border-collapse:collapse">'
         "<tr style='text-align:left'><th>frame</th><th>det.</th><th>weight</th>"
         f"<th>dominant</th><th>gt</th></tr>{rows}</table></div>"
+    )
+
+
+def _probability(log_odds: float) -> float:
+    return 1.0 / (1.0 + math.exp(-min(max(log_odds, -700.0), 700.0)))
+
+
+def _existence_plot(history: Sequence[ExistenceUpdate], p_confirm: float, p_discard: float) -> str:
+    """An inline SVG of the existence probability over the frames of ``history``, with the
+    confirm and discard thresholds dashed."""
+    w, h, pad = 260.0, 70.0, 4.0
+    f0, f1 = history[0].frame, history[-1].frame
+    span = max(f1 - f0, 1)
+
+    def xy(frame: int, p: float) -> str:
+        x = pad + (w - 2 * pad) * (frame - f0) / span
+        y = pad + (h - 2 * pad) * (1.0 - p)
+        return f"{x:.1f},{y:.1f}"
+
+    pts = " ".join(xy(u.frame, _probability(u.log_odds)) for u in history)
+    lines = "".join(
+        f'<line x1="{pad}" x2="{w - pad}" y1="{pad + (h - 2 * pad) * (1 - p):.1f}" '
+        f'y2="{pad + (h - 2 * pad) * (1 - p):.1f}" stroke="{c}" stroke-dasharray="3,3"/>'
+        for p, c in ((p_confirm, OK_COLOR), (p_discard, WRONG_COLOR))
+    )
+    dots = "".join(
+        f'<circle cx="{xy(u.frame, _probability(u.log_odds)).split(",")[0]}" '
+        f'cy="{xy(u.frame, _probability(u.log_odds)).split(",")[1]}" r="2" '
+        f'fill="{WRONG_COLOR if u.event is ExistenceEvent.MISS else POSTERIOR_COLOR}"/>'
+        for u in history
+    )
+    return (
+        f'<svg id="bpda-existence-plot" width="{w:.0f}" height="{h:.0f}" '
+        'style="background:#fafafa;border:1px solid #ddd">'
+        f'{lines}<polyline points="{pts}" fill="none" stroke="{POSTERIOR_COLOR}"/>{dots}</svg>'
+        f'<div style="font-size:0.75em;color:#666">P(exists), frames {f0}–{f1}; dashed: '
+        f"p_confirm {p_confirm:g}, p_discard {p_discard:g}; red dots: misses</div>"
+    )
+
+
+def existence_html(
+    history: Sequence[ExistenceUpdate],
+    frame: int,
+    p_confirm: float,
+    p_discard: float,
+    min_sightings: int = 1,
+    max_rows: int = 12,
+) -> str:
+    """Why a tentative landmark was confirmed or discarded, or where it stands at ``frame``
+    (docs/design-existence.md): its existence probability over time, its birth prior, its
+    sightings and misses with what each added to the log-odds. Empty without a history (the
+    count rule, or a landmark born confirmed)."""
+    shown = [u for u in history if u.frame <= frame]
+    if not shown:
+        return ""
+    last = shown[-1]
+    p = _probability(last.log_odds)
+    prior = shown[0].delta if shown[0].event is ExistenceEvent.BIRTH else 0.0
+    kinds = {e: [u for u in shown if u.event is e] for e in ExistenceEvent}
+    sights, misses, merges = (
+        kinds[ExistenceEvent.SIGHTING],
+        kinds[ExistenceEvent.MISS],
+        kinds[ExistenceEvent.MERGE],
+    )
+    n_sight = len(sights) + (1 if kinds[ExistenceEvent.BIRTH] else 0)
+    tally = (
+        f"birth prior {prior:+.2f}, {n_sight} sightings (birth included; "
+        f"{sum(u.delta for u in sights):+.2f}), {len(misses)} misses "
+        f"({sum(u.delta for u in misses):+.2f})"
+        + (f", {len(merges)} merges ({sum(u.delta for u in merges):+.2f})" if merges else "")
+    )
+    if last.status is LandmarkStatus.CONFIRMED:
+        verdict = (
+            f'<span style="color:{OK_COLOR}">confirmed at frame {last.frame}</span>: '
+            f"P(exists) {p:.4f} ≥ p_confirm {p_confirm:g} after {tally}"
+        )
+    elif last.status is LandmarkStatus.DISCARDED:
+        verdict = (
+            f'<span style="color:{WRONG_COLOR}">discarded at frame {last.frame}</span>: '
+            f"P(exists) {p:.4f} ≤ p_discard {p_discard:g} after {tally}"
+        )
+    else:
+        verdict = (
+            f"tentative at frame {frame}: P(exists) {p:.4f} after {tally}; confirmed at ≥ "
+            f"{p_confirm:g} with ≥ {min_sightings} sightings, discarded at ≤ {p_discard:g}"
+        )
+    rows = "".join(
+        f"<tr><td>{u.frame}</td><td>{u.event.value}"
+        + (f" L{u.merged_from}" if u.merged_from is not None else "")
+        + f"</td><td>{u.weight:.2f}</td><td>{u.delta:+.2f}</td>"
+        f"<td>{_probability(u.log_odds):.4f}</td></tr>"
+        for u in shown[-max_rows:][::-1]
+    )
+    return (
+        '<div id="bpda-existence" style="margin-top:4px">'
+        f"<div><b>existence</b> · {verdict}</div>"
+        f"{_existence_plot(shown, p_confirm, p_discard)}"
+        '<table style="width:100%;font-size:0.82em;border-collapse:collapse">'
+        "<tr style='text-align:left'><th>frame</th><th>event</th><th>weight</th>"
+        f"<th>Δ log-odds</th><th>P(exists)</th></tr>{rows}</table></div>"
+    )
+
+
+def statistics_html(stats: ExistenceStatistics | None, class_names: Sequence[str]) -> str:
+    """The sensor statistics learned so far (docs/design-existence.md §5), one line; empty
+    under the count rule."""
+    if stats is None:
+        return ""
+    pd = np.asarray(stats.p_detect_by_class, dtype=float)
+    top = np.argsort(-pd)[:3] if len(pd) else []
+    by_class = ", ".join(f"{html.escape(class_names[k])} {pd[k]:.2f}" for k in top)
+    return (
+        f'<span id="bpda-sensor-stats">learned P_D {stats.p_detect:.2f}'
+        + (f" ({by_class})" if by_class else "")
+        + f" · clutter {stats.clutter_per_frame:.2f}/frame · births "
+        f"{stats.births_per_frame:.3f}/frame (prior log-odds {stats.birth_log_odds:+.2f})"
+        "</span>"
     )
 
 

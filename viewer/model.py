@@ -7,7 +7,9 @@ The viewer never talks to a run log or an estimator directly. It asks a :class:`
   ``t``, the current pose, every landmark held then (tentative ones included) and that frame's
   association records (DESIGN.md §2.8),
 - the run-wide indexes of :class:`RunIndex` (ambiguous decisions, which detections built a
-  landmark, the ground-truth object a landmark stands for, per-frame entropy),
+  landmark, the ground-truth object a landmark stands for, per-frame entropy, each tentative
+  landmark's existence changes and the learned sensor statistics per frame:
+  docs/design-existence.md),
 - ground truth (trajectory positions and landmarks) when the data set has it.
 
 Two implementations:
@@ -27,6 +29,7 @@ copy every :data:`CHECKPOINT_EVERY` frames; the current pose is always exact.
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 from collections import Counter, OrderedDict
@@ -43,6 +46,9 @@ from bpda_slam.core.types import (
     Dataset,
     Decision,
     Detection,
+    ExistenceEvent,
+    ExistenceStatistics,
+    ExistenceUpdate,
     GroundTruthLandmark,
     LandmarkState,
     LandmarkStatus,
@@ -149,6 +155,8 @@ class StepDelta:
     associations: tuple[AssociationRecord, ...]
     frontend_ms: float
     backend_ms: float
+    existence: tuple[ExistenceUpdate, ...] = ()
+    sensor_statistics: ExistenceStatistics | None = None
 
 
 class DeltaEncoder:
@@ -186,11 +194,14 @@ class DeltaEncoder:
             associations=tuple(result.associations),
             frontend_ms=float(result.timings.frontend_ms),
             backend_ms=float(result.timings.backend_ms),
+            existence=tuple(result.existence),
+            sensor_statistics=result.sensor_statistics,
         )
 
 
 _DECISIONS = tuple(Decision)
 _STATUSES = tuple(LandmarkStatus)
+_EVENTS = tuple(ExistenceEvent)
 
 
 def _ids(values: Sequence[int | None]) -> tuple[np.ndarray, np.ndarray]:
@@ -226,7 +237,40 @@ def pack_deltas(deltas: Sequence[StepDelta]) -> dict[str, np.ndarray]:
     cand_values = np.array([c[1:] for c in cands], dtype=float).reshape(-1, 6)
     decision_code = {d: i for i, d in enumerate(_DECISIONS)}
     status_code = {s: i for i, s in enumerate(_STATUSES)}
+    event_code = {e: i for i, e in enumerate(_EVENTS)}
+    ups = [u for d in deltas for u in d.existence]
+    stats = [d.sensor_statistics for d in deltas]
+    have = [s is not None for s in stats]
+    K_stats = next((len(s.p_detect_by_class) for s in stats if s is not None), 0)
     return {
+        "n_existence": np.array([len(d.existence) for d in deltas], dtype=np.int64),
+        "ex_int": np.array(
+            [
+                (
+                    u.landmark,
+                    event_code[u.event],
+                    status_code[u.status],
+                    -1 if u.merged_from is None else u.merged_from,
+                )
+                for u in ups
+            ],
+            dtype=np.int64,
+        ).reshape(-1, 4),
+        "ex_float": np.array([(u.delta, u.log_odds, u.weight) for u in ups], dtype=float).reshape(
+            -1, 3
+        ),
+        "has_stats": np.array(have, dtype=bool),
+        "stats": np.array(
+            [
+                (s.p_detect, s.clutter_per_frame, s.births_per_frame, s.birth_log_odds)
+                for s in stats
+                if s is not None
+            ],
+            dtype=float,
+        ).reshape(-1, 4),
+        "stats_pd": np.array(
+            [s.p_detect_by_class for s in stats if s is not None], dtype=float
+        ).reshape(sum(have), K_stats),
         "frame": np.array([d.frame for d in deltas], dtype=np.int64),
         "stamp": np.array([d.stamp for d in deltas], dtype=float),
         "T": np.array([d.T_world_body for d in deltas], dtype=float).reshape(-1, 4, 4),
@@ -331,8 +375,12 @@ def unpack_deltas(packed: Mapping[str, np.ndarray]) -> list[StepDelta]:
             )
         )
         c0 += n_cand
+    n_ex = packed["n_existence"].tolist() if "n_existence" in packed else [0] * len(packed["frame"])
+    has_stats = packed["has_stats"].tolist() if "has_stats" in packed else [False] * len(n_ex)
+    ex_int = packed["ex_int"].tolist() if n_ex and sum(n_ex) else []
+    ex_float = packed["ex_float"].tolist() if ex_int else []
     out = []
-    m0 = s0 = r0 = a0 = 0
+    m0 = s0 = r0 = a0 = e0 = k0 = 0
     for i, (frame, stamp, n_m, n_s, n_r, n_a) in enumerate(
         zip(
             packed["frame"].tolist(),
@@ -345,6 +393,27 @@ def unpack_deltas(packed: Mapping[str, np.ndarray]) -> list[StepDelta]:
         )
     ):
         fe_ms, be_ms = packed["ms"][i].tolist()
+        existence = tuple(
+            ExistenceUpdate(
+                frame,
+                lm,
+                _EVENTS[ev],
+                fl[0],
+                fl[1],
+                fl[2],
+                _STATUSES[st],
+                None if src < 0 else src,
+            )
+            for (lm, ev, st, src), fl in zip(
+                ex_int[e0 : e0 + n_ex[i]], ex_float[e0 : e0 + n_ex[i]], strict=True
+            )
+        )
+        statistics = None
+        if has_stats[i]:
+            pd, clutter, births, l0 = packed["stats"][k0].tolist()
+            statistics = ExistenceStatistics(pd, packed["stats_pd"][k0], clutter, births, l0)
+            k0 += 1
+        e0 += n_ex[i]
         out.append(
             StepDelta(
                 frame=frame,
@@ -357,6 +426,8 @@ def unpack_deltas(packed: Mapping[str, np.ndarray]) -> list[StepDelta]:
                 associations=tuple(recs[a0 : a0 + n_a]),
                 frontend_ms=fe_ms,
                 backend_ms=be_ms,
+                existence=existence,
+                sensor_statistics=statistics,
             )
         )
         m0, s0, r0, a0 = m0 + n_m, s0 + n_s, r0 + n_r, a0 + n_a
@@ -422,7 +493,11 @@ class RunIndex:
       ground-truth ids of the detections whose dominant hypothesis it was);
     - ``ambiguous``: every ambiguous record (DESIGN.md §2.5), in frame order;
     - per-frame entropy (max and mean) and the number of distinct ground-truth landmarks
-      detected so far.
+      detected so far;
+    - ``existence[j]``: the existence changes of landmark ``j`` while it was tentative, and
+      ``statistics``: the learned ``P_D``, clutter and birth rates after each frame (frames in
+      ``statistics_frames``), both from ``landmarks.rule = existence`` runs
+      (docs/design-existence.md; :meth:`add_existence`).
     """
 
     def __init__(self, min_weight: float = MIN_COMPONENT_WEIGHT, soft: bool = True) -> None:
@@ -437,7 +512,36 @@ class RunIndex:
         self.has_detection_gt = False
         self._seen: set[int] = set()
         self.frames_indexed = 0
+        self.existence: dict[int, list[ExistenceUpdate]] = {}
+        self.statistics_frames: list[int] = []
+        self.statistics: list[ExistenceStatistics] = []
         self.lock = threading.RLock()
+
+    def add_existence(
+        self,
+        frame: int,
+        updates: Sequence[ExistenceUpdate],
+        statistics: ExistenceStatistics | None,
+    ) -> None:
+        """Index frame ``frame``'s existence changes and learned statistics (in frame order)."""
+        with self.lock:
+            for u in updates:
+                self.existence.setdefault(u.landmark, []).append(u)
+            if statistics is not None:
+                self.statistics_frames.append(int(frame))
+                self.statistics.append(statistics)
+
+    def existence_of(self, landmark: int, frame: int) -> list[ExistenceUpdate]:
+        """Landmark ``landmark``'s existence changes up to ``frame``."""
+        with self.lock:
+            return [u for u in self.existence.get(landmark, ()) if u.frame <= frame]
+
+    def statistics_at(self, frame: int) -> ExistenceStatistics | None:
+        """The sensor statistics learned up to ``frame`` (``None`` before any, or under the
+        count rule)."""
+        with self.lock:
+            k = bisect.bisect_right(self.statistics_frames, frame) - 1
+            return self.statistics[k] if k >= 0 else None
 
     def add_frame(self, frame: int, records: Sequence[AssociationRecord]) -> None:
         """Index frame ``frame`` (frames must come in order 0, 1, 2, ...)."""
@@ -690,6 +794,7 @@ class LiveRun:
                 self._ambiguous_frames.append(t)
             if any(r.tempered for r in d.associations):
                 self._tempered_frames.append(t)
+            self.index.add_existence(t, d.existence, d.sensor_statistics)
             self.index.add_frame(t, d.associations)
             self._version += 1
         self._notify()
@@ -1125,6 +1230,9 @@ class LogRun:
                     time.sleep(0.005)  # a browser is scrubbing: let it have the CPU
                 with self._lock:
                     recs = self._log.associations_at(t)
+                    ex = self._log.existence_at(t)
+                if ex is not None:
+                    self.index.add_existence(t, ex.updates, ex.statistics)
                 self.index.add_frame(t, recs)
                 rows.extend(
                     (r.frame, r.index, r.landmark, r.decision, r.gt_landmark, r.has_gt)
