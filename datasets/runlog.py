@@ -1249,6 +1249,7 @@ class _LogEncoder:
         self._summary = {
             "counts": counts,
             "estimator_counts": jsonable(summary.extra.get("counts", {})),
+            "existence": jsonable(summary.extra.get("existence")),
             "runtime_s": float(summary.runtime_s),
             "strategy": str(summary.extra.get("strategy", "")),
         }
@@ -1272,6 +1273,7 @@ class _LogEncoder:
                 "metrics": json.dumps(None if metrics is None else jsonable(metrics)),
                 "counts": json.dumps(self._summary["counts"]),
                 "estimator_counts": json.dumps(self._summary["estimator_counts"]),
+                "existence": json.dumps(self._summary["existence"]),
                 "runtime_s": repr(self._summary["runtime_s"]),
                 "writer_ms_per_frame": repr(self.mean_step_ms),
                 "caller_ms_per_frame": json.dumps(self.caller_ms_per_frame),

@@ -355,6 +355,12 @@ def test_existence_channel_holds_every_step_s_changes(logged: Logged, log: rl.Ru
                 assert math.isclose(getattr(g, name), getattr(w, name), rel_tol=1e-6), name
         changes += len(res.existence)
     assert changes > 100
+    # the summary keeps the run's final existence report (docs/design-existence.md §5)
+    summary = logged.recorder.summary
+    assert summary is not None and log.summary is not None
+    report = log.summary["existence"]
+    assert report == json.loads(json.dumps(rl.jsonable(summary.extra["existence"])))
+    assert report["rule"] == "existence" and 0 < report["p_detect"] < 1
     decided = {u.status for r in logged.recorder.results for u in r.existence}
     assert LandmarkStatus.CONFIRMED in decided
 

@@ -954,3 +954,7 @@ def test_metrics_table_shows_the_noise_calibration() -> None:
     assert "odometry NIS, stated covariance" in table and "detection NIS, calibrated" in table
     assert f"{metrics['nis_detection_stated']:.4g}" in table
     assert 'id="bpda-calibration"' in table and "noise calibration:" in table
+    # the existence rule's learned statistics (docs/design-existence.md §5)
+    assert "detection probability P_D (learned)" in table
+    assert f"{metrics['existence_p_detect']:.4g}" in table
+    assert f"{metrics['existence_clutter_per_frame']:.4g}" in table

@@ -29,6 +29,9 @@ TABLE_ROWS: tuple[tuple[str, str, int], ...] = (
     ("nis_odometry_calibrated", "odometry NIS, calibrated", 0),
     ("nis_detection_stated", "detection NIS, stated covariance", 0),
     ("nis_detection_calibrated", "detection NIS, calibrated", 0),
+    ("existence_p_detect", "detection probability P_D (learned)", 0),
+    ("existence_clutter_per_frame", "clutter per frame (learned)", 0),
+    ("existence_births_per_frame", "new landmarks per frame (learned)", 0),
 )
 """Rows of the viewer's metrics table: key, label, and whether higher (+1) or lower (-1) is
 better (0: neither)."""
