@@ -292,9 +292,12 @@ class HeightBand:
 
 def existence_metrics(report: dict | None) -> dict[str, object]:
     """The run summary's existence report (``RunSummary.extra["existence"]``) as flat metrics
-    (``existence_*``) for the metrics table and JSON; empty for the count rule."""
-    if not report or report.get("rule") != ConfirmationRule.EXISTENCE.value:
-        return {"confirmation_rule": None if not report else report.get("rule")}
+    (``existence_*``) for the metrics table and JSON: only the rule for the count rule, nothing
+    without a report (a result export evaluated later does not say which rule made it)."""
+    if not report:
+        return {}
+    if report.get("rule") != ConfirmationRule.EXISTENCE.value:
+        return {"confirmation_rule": report.get("rule")}
     return {
         "confirmation_rule": report["rule"],
         "existence_p_detect": report.get("p_detect"),
