@@ -267,25 +267,29 @@ class HeightBand:
 
     def __init__(self, capacity: int = 4000) -> None:
         self.capacity = int(capacity)
-        self._z: list[float] = []
-        self._var: list[float] = []
+        # preallocated buffers: the statistics are recomputed on every frame that adds
+        # detections until the sample is full, so the sample is not rebuilt from lists each time
+        self._z = np.empty(self.capacity)
+        self._var = np.empty(self.capacity)
+        self._n = 0
         self._value: float | None = None
 
     def add(self, zw_z: np.ndarray, Rw_zz: np.ndarray) -> None:
-        room = self.capacity - len(self._z)
+        room = self.capacity - self._n
         if room <= 0 or not len(zw_z):
             return
-        self._z.extend(np.asarray(zw_z[:room], dtype=float).tolist())
-        self._var.extend(np.asarray(Rw_zz[:room], dtype=float).tolist())
+        k = min(room, len(zw_z))
+        self._z[self._n : self._n + k] = np.asarray(zw_z[:k], dtype=float)
+        self._var[self._n : self._n + k] = np.asarray(Rw_zz[:k], dtype=float)
+        self._n += k
         self._value = None
 
     def height(self) -> float:
         if self._value is None:
-            if not self._z:
+            if not self._n:
                 return 1.0
-            z = np.asarray(self._z)
-            lo, hi = np.quantile(z, [0.05, 0.95])
-            floor = math.sqrt(2.0 * math.pi * 2.0 * float(np.median(self._var)))
+            lo, hi = np.quantile(self._z[: self._n], [0.05, 0.95])
+            floor = math.sqrt(2.0 * math.pi * 2.0 * float(np.median(self._var[: self._n])))
             self._value = max(float(hi - lo), floor)
         return self._value
 
