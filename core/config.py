@@ -172,6 +172,31 @@ class LoopClosureConfig(_Section):
     max_sources: int = Field(
         64, ge=2, description="recent landmarks considered per search (the most recently seen)"
     )
+    max_candidates: int = Field(
+        8,
+        ge=1,
+        description="old landmarks a recent one may pair with (the most plausible under the drift)",
+    )
+    pair_probability: float = Field(
+        0.99,
+        gt=0,
+        lt=1,
+        description="chi-square probability of a pair's plausibility under the drift (3 dof) "
+        "and of two pairs' consistency (2 dof) (:mod:`.closure_consistency`)",
+    )
+    plausibility_probability: float = Field(
+        0.999,
+        gt=0,
+        lt=1,
+        description="chi-square probability (4 dof) within which the correction must lie "
+        "under the odometry's drift since the matched landmarks were last seen",
+    )
+    clique_budget: int = Field(
+        20_000,
+        ge=100,
+        description="branch-and-bound expansions per maximum-clique search (beyond it the "
+        "largest clique found stands, recorded as inexact)",
+    )
 
 
 class BackendConfig(_Section):

@@ -18,6 +18,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from .backend import Backend
+from .closure_consistency import ClosureAssessment, DriftTrack, Outcome, assess_closure
 from .config import CalibrationMode, Config, Strategy
 from .crp import log_new_likelihood
 from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
@@ -31,7 +32,6 @@ from .noise_calibration import (
     push_frame,
 )
 from .relative_uncertainty import OdometryCovarianceTrack, gate_inflation
-from .revisit import Correction, find_correction
 from .strategies import DetectionInput, FrameContext, Hypotheses, make_strategy
 from .types import (
     AssociationRecord,
@@ -123,8 +123,14 @@ class Estimator:
         self._path: list[float] = []  # odometry path length (m) up to each processed frame
         self._born_since_search = False  # a landmark was born since the last revisit search
         self._rng = np.random.default_rng(config.seed)
-        self.loop_closures: list[dict[str, float | int]] = []
+        self.loop_closures: list[dict[str, object]] = []  # accepted closures
+        self.closure_candidates: list[dict[str, object]] = []  # every candidate, judged
+        self._lc_searches = 0
         self._lc_candidate: tuple[float, np.ndarray] | None = None  # (path, transform)
+        # the odometry covariance in use, accumulated (loop-closure plausibility)
+        self._drift_track = DriftTrack()
+        # diagnostics only (never used in a decision): ground-truth votes per landmark
+        self._gt_votes: dict[int, dict[int, int]] = {}
         self._odo_track = (
             OdometryCovarianceTrack() if fe.relative_pose_uncertainty else None
         )  # frontend.relative_pose_uncertainty
@@ -223,7 +229,7 @@ class Estimator:
         t0 = time.perf_counter()
         first = self._T_prev is None
         frame = self._calibrate_online(frame)
-        lc_changed, lc_removed = (set(), []) if first else self._revisit()
+        lc_changed, lc_removed = (set(), []) if first else self._revisit(frame.index)
         T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
         self.backend.add_pose(frame.index, T_pred, None if first else frame.odometry)
         Q = frame.odometry.covariance
@@ -231,6 +237,7 @@ class Estimator:
         ct, cr = self._drift_now
         self._drift_now = (ct + dt, cr + dr)
         self._drift_at[frame.index] = self._drift_now
+        self._drift_track.push(frame.index, T_pred, None if first else frame.odometry.covariance)
         if self._odo_track is not None:
             scale = self.config.frontend.relative_pose_scale
             Q = None if first else scale * frame.odometry.covariance
@@ -405,6 +412,7 @@ class Estimator:
             rt, rr = ratio.translation, ratio.rotation
             self._drift_at = {f: (t * rt, r * rr) for f, (t, r) in self._drift_at.items()}
             self._drift_now = (self._drift_now[0] * rt, self._drift_now[1] * rr)
+            self._drift_track.rescale(rr, rt)
             if rebuild:
                 self._T_prev = self.backend.pose(self.frames[-1])
             self._P_prev = None
@@ -683,6 +691,9 @@ class Estimator:
         )
         self.assignment[(frame, det.index)] = j
         self._by_landmark.setdefault(j, []).append((frame, det.index))
+        if det.gt_landmark is not None:
+            votes = self._gt_votes.setdefault(j, {})
+            votes[det.gt_landmark] = votes.get(det.gt_landmark, 0) + 1
         if h.ambiguous:
             self.counts["ambiguous"] += 1
         if h.tempered:
@@ -824,13 +835,16 @@ class Estimator:
         for key in moved:
             self.assignment[key] = keep
         self._by_landmark.setdefault(keep, []).extend(moved)
+        votes = self._gt_votes.setdefault(keep, {})
+        for g, c in self._gt_votes.pop(lose, {}).items():
+            votes[g] = votes.get(g, 0) + c
 
     def _path_at(self, frames: np.ndarray) -> np.ndarray:
         """Odometry path length (m) at the given processed frames."""
         idx = np.searchsorted(np.asarray(self.frames), frames)
         return np.asarray(self._path)[np.clip(idx, 0, len(self._path) - 1)]
 
-    def _revisit(self) -> tuple[set[int], list[int]]:
+    def _revisit(self, frame: int) -> tuple[set[int], list[int]]:
         """Before a frame: look for a loop closure after drift (:mod:`.revisit`) when
         landmarks were born since the last look. "Recent" landmarks were born within
         ``window_ranges`` sensor ranges of travel, "old" ones are confirmed and unseen for as
@@ -861,8 +875,10 @@ class Estimator:
         r0 = float(np.sqrt(self.d2_max * 2.0 * m.max_covariance_eig))
         radius = r0 + lc.drift_fraction * since_seen[old]
         pi = m.pi
-        anchor = self._T_prev[:3, 3] if self._T_prev is not None else np.zeros(3)
-        corr = find_correction(
+        T_now = self._T_prev if self._T_prev is not None else np.eye(4)
+        anchor = T_now[:3, 3]
+        self._lc_searches += 1
+        res = assess_closure(
             src,
             m.mean[src],
             m.cov[src],
@@ -871,24 +887,53 @@ class Estimator:
             m.mean[dst],
             m.cov[dst],
             pi[dst],
-            radius,
-            anchor=anchor,
+            m.last_seen[dst],
+            self._drift_track,
+            T_now,
             d2_max=self.d2_max,
             semantic_gate=self.config.frontend.semantic_gate,
+            slack=lc.slack,
             max_yaw=lc.max_yaw,
             min_inliers=lc.min_inliers,
             min_inlier_fraction=lc.min_inlier_fraction,
-            max_hypotheses=lc.max_hypotheses,
-            rng=self._rng,
-            must_include=new_ids,
-            slack=lc.slack,
             min_margin=lc.min_margin,
+            max_candidates=lc.max_candidates,
+            pair_probability=lc.pair_probability,
+            plausibility_probability=lc.plausibility_probability,
+            clique_budget=lc.clique_budget,
+            dst_radius=radius,
         )
-        if corr is None:
+        if res is None:
             return set(), []
-        if not self._confirmed_correction(corr.transform, now, window, r0, anchor):
+        outcome = res.outcome
+        if outcome is Outcome.ACCEPTED and not self._confirmed_correction(
+            res.transform, now, window, r0, anchor
+        ):
+            outcome = Outcome.UNCONFIRMED
+        self._record_candidate(frame, res, outcome)
+        if outcome is not Outcome.ACCEPTED:
             return set(), []
-        return self._close_loop(corr)
+        return self._close_loop(res)
+
+    def _landmark_truth(self, j: int) -> int | None:
+        """The ground-truth object most of landmark ``j``'s detections came from (diagnostics
+        of the closure records only; no decision reads it)."""
+        votes = self._gt_votes.get(int(j))
+        if not votes:
+            return None
+        return max(votes.items(), key=lambda kv: (kv[1], -kv[0]))[0]
+
+    def _record_candidate(self, frame: int, res: ClosureAssessment, outcome: Outcome) -> None:
+        """Record a judged candidate closure (docs/loop-closure.md, "Records"); with ground
+        truth in the frames, how many of its pairs join one object."""
+        rec: dict[str, object] = {"frame": int(frame), **res.as_dict()}
+        rec["outcome"] = outcome.value
+        truth = [(self._landmark_truth(i), self._landmark_truth(j)) for i, j in res.pairs]
+        known = [(a, b) for a, b in truth if a is not None and b is not None]
+        if known:
+            rec["pairs_true"] = sum(a == b for a, b in known)
+            rec["pairs_known"] = len(known)
+        self.closure_candidates.append(rec)
 
     def _confirmed_correction(
         self, C: np.ndarray, now: float, window: float, r0: float, anchor: np.ndarray
@@ -913,7 +958,7 @@ class Estimator:
             self._lc_candidate = None
         return bool(same)
 
-    def _close_loop(self, corr: Correction) -> tuple[set[int], list[int]]:
+    def _close_loop(self, corr: ClosureAssessment) -> tuple[set[int], list[int]]:
         """Apply an accepted correction: the poses after the old landmarks were last seen
         move by a share of it that grows with the path travelled (all of it from the first
         recent landmark's birth on), the landmarks last seen there with their pose, each
@@ -955,16 +1000,9 @@ class Estimator:
         self._P_prev = None  # the pose covariance comes from iSAM2 again
         self._revisit_due = True  # this frame's update reports the moved poses
         self.counts["loop_closures"] += 1
-        self.loop_closures.append(
-            {
-                "frame": int(self.frames[-1]),
-                "inliers": len(corr.pairs),
-                "runner_up": corr.runner_up,
-                "hypotheses": corr.hypotheses,
-                "yaw": corr.yaw,
-                "displacement": corr.displacement,
-            }
-        )
+        rec = dict(self.closure_candidates[-1])
+        rec["inliers"] = len(corr.pairs)
+        self.loop_closures.append(rec)
         return set(moving.tolist()) | set(dst.tolist()), [int(i) for i in src]
 
     def _expire(self, frame: int, T: np.ndarray) -> tuple[list[int], list[tuple[int, int]]]:
@@ -1056,6 +1094,8 @@ class Estimator:
                 "counts": {**self.counts, "qr_fallbacks": self.backend.qr_fallbacks},
                 "strategy": self.strategy.name,
                 "loop_closures": list(self.loop_closures),
+                "loop_closure_candidates": list(self.closure_candidates),
+                "loop_closure_searches": self._lc_searches,
                 "calibration": calibration,
             },
         )
