@@ -147,7 +147,7 @@ class SemanticSpec:
 @dataclass(slots=True)
 class _Entry:
     keys: tuple[int, ...]  # every variable the factor refers to (bookkeeping, removal)
-    kind: str  # "prior" | "odometry" | "semantic" | "recovery"
+    kind: str  # "prior" | "odometry" | "semantic" | "recovery" | "identity"
     factor: gtsam.NonlinearFactor | None = None  # what iSAM2 holds; None: linearise first
     isam_keys: tuple[int, ...] = ()  # the keys of ``factor``
     semantic: SemanticSpec | None = None
@@ -241,6 +241,7 @@ class Backend:
         self._refs: dict[int, set[int]] = {}  # key -> handles of factors referring to it
         self._isam_count: dict[int, int] = {}  # key -> factors (with a factor) involving it
         self._detections: dict[tuple[int, int], int] = {}
+        self._identity_params: dict[tuple[int, int], tuple[float, float]] = {}
 
         self._frames: list[int] = []
         self._pose_pending: dict[int, gtsam.Pose3] = {}
@@ -469,8 +470,9 @@ class Backend:
 
         Each semantic factor that refers to ``j`` is rebuilt with ``into`` in its place; when
         both were components, one remains with the sum of their weights (capped at 1), in the
-        position of the first. Recovery priors on ``L(j)`` go with it. Takes effect at the next
-        :meth:`update`.
+        position of the first. An identity (:meth:`add_identity`) is re-targeted, and dropped
+        when it would join ``into`` with itself. Recovery priors on ``L(j)`` go with it. Takes
+        effect at the next :meth:`update`.
         """
         j, into = int(j), int(into)
         for k in (j, into):
@@ -479,8 +481,15 @@ class Backend:
         if j == into:
             raise BackendError(f"cannot merge landmark {j} into itself")
         for handle in sorted(self._refs.get(L(j), ())):
-            spec = self._entries[handle].semantic
+            entry = self._entries[handle]
+            spec = entry.semantic
             self._unregister(handle)
+            if entry.kind == "identity":  # a loop closure's identity follows the merge
+                a, b = (into if _index(key) == j else _index(key) for key in entry.keys)
+                sigma, kernel = self._identity_params[entry.keys]
+                if a != b:
+                    self._register(self._identity_entry(a, b, sigma, kernel), handle)
+                continue
             if spec is None:  # a recovery prior on L(j)
                 continue
             weights: dict[int, float] = {}
@@ -490,6 +499,59 @@ class Backend:
             new = self._rebuilt(spec, candidates=tuple(weights.items()))
             self._register(self._semantic_entry(new), handle)
         self._forget_landmark(j)
+
+    @_adopts_final
+    def add_identity(self, j: int, k: int, sigma: float, kernel: float) -> int:
+        """A reversible landmark identity ``L(j) == L(k)`` (a loop closure's pair,
+        docs/loop-closure.md "Reversible"): a ``BetweenFactorPoint3`` with measurement zero,
+        isotropic ``sigma`` (m) and a Geman-McClure kernel of width ``kernel`` (whitened
+        units), whose weight falls towards zero when the rest of the graph pulls the two
+        apart. Returns its handle (:meth:`remove_factor`). A merge of either landmark
+        re-targets it (:meth:`merge_landmark`); the removal of either removes it."""
+        j, k = int(j), int(k)
+        for m in (j, k):
+            if m not in self._landmarks_known:
+                raise BackendError(f"identity: landmark {m} does not exist")
+        if j == k:
+            raise BackendError(f"identity: landmark {j} with itself")
+        return self._register(self._identity_entry(j, k, float(sigma), float(kernel)))
+
+    def _identity_entry(self, j: int, k: int, sigma: float, kernel: float) -> _Entry:
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.GemanMcClure.Create(kernel),
+            gtsam.noiseModel.Isotropic.Sigma(3, sigma),
+        )
+        keys = (L(j), L(k))
+        factor = gtsam.BetweenFactorPoint3(*keys, np.zeros(3), noise)
+        entry = _Entry(keys, "identity", factor, keys)
+        self._identity_params[keys] = (sigma, kernel)
+        return entry
+
+    def has_landmark(self, j: int) -> bool:
+        """Is ``L(j)`` known (added and neither removed nor merged away)?"""
+        return int(j) in self._landmarks_known
+
+    def has_factor(self, handle: int) -> bool:
+        """Is ``handle`` an active factor (not removed with a landmark)?"""
+        return handle in self._entries
+
+    @_adopts_final
+    def remove_factor(self, handle: int) -> None:
+        """Remove a non-semantic factor added by handle (an identity, :meth:`add_identity`)."""
+        entry = self._entries.get(handle)
+        if entry is None or entry.semantic is not None:
+            raise BackendError(f"no removable factor with handle {handle}")
+        self._unregister(handle)
+
+    def identity_residual(self, handle: int) -> float:
+        """Whitened distance ``|L(j) - L(k)| / sigma`` of identity ``handle`` at the current
+        estimate (the kernel's weight is ``(c^2 / (c^2 + r^2))^2``)."""
+        entry = self._entries.get(handle)
+        if entry is None or entry.kind != "identity":
+            raise BackendError(f"no identity factor with handle {handle}")
+        sigma, _ = self._identity_params[entry.keys]
+        p = self.landmarks([_index(k) for k in entry.keys])
+        return float(np.linalg.norm(p[0] - p[1]) / sigma)
 
     @_adopts_final
     def reinitialize(self, poses: dict[int, np.ndarray], landmarks: dict[int, np.ndarray]) -> None:

@@ -191,6 +191,36 @@ class LoopClosureConfig(_Section):
         description="chi-square probability (4 dof) within which the correction must lie "
         "under the odometry's drift since the matched landmarks were last seen",
     )
+    reversible: bool = Field(
+        True,
+        description="an accepted closure joins its pairs in the back-end by robust identity "
+        "factors and stays on probation (reinforced or rejected and taken back) instead of "
+        "merging them at once",
+    )
+    identity_sigma: float = Field(
+        0.05, gt=0, description="m, smallest standard deviation of an identity factor"
+    )
+    identity_kernel: float = Field(
+        3.0,
+        gt=0,
+        description="Geman-McClure width of an identity factor (whitened); a median residual "
+        "beyond it rejects the closure",
+    )
+    probation_frames: int = Field(
+        100, ge=1, description="frames after which an uncontradicted closure is reinforced"
+    )
+    probation_min_detections: int = Field(
+        20,
+        ge=1,
+        description="hits and misses (old landmarks seen or not where the correction "
+        "predicts them) needed before the hit fraction can reject a closure",
+    )
+    reject_fraction: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="a closure whose hits are fewer than this share of hits and misses is rejected",
+    )
     clique_budget: int = Field(
         20_000,
         ge=100,

@@ -22,7 +22,7 @@ from .closure_consistency import ClosureAssessment, DriftTrack, Outcome, assess_
 from .config import CalibrationMode, Config, Strategy
 from .crp import log_new_likelihood
 from .gating import GateResult, gate_threshold, joint_gate, joint_gate_batch
-from .landmarks import CONFIRMED, DISCARDED, LandmarkMap
+from .landmarks import CONFIRMED, DISCARDED, TENTATIVE, LandmarkMap
 from .noise_calibration import (
     STATED,
     NoiseCalibration,
@@ -51,6 +51,25 @@ from .types import (
 
 class EstimatorError(ValueError):
     """A frame the estimator cannot take (out of order, wrong number of classes)."""
+
+
+@dataclasses.dataclass
+class _Probation:
+    """A loop closure accepted reversibly, until reinforced or rejected
+    (:meth:`Estimator._review_closures`, docs/loop-closure.md "Reversible")."""
+
+    number: int  # index in Estimator.loop_closures
+    frame: int  # of the acceptance
+    pairs: list[tuple[int, int]]
+    handles: list[int]  # the back-end's identity factors
+    snaps: list[dict[str, object]]  # what each front-end merge needs to be taken back
+    xi: np.ndarray  # the correction (Pose3 tangent) and how it was spread along the path
+    p_a: float
+    p_s: float
+    t_a: int
+    old: np.ndarray  # bool per landmark id: the old landmarks the closure predicts
+    hits: int = 0
+    misses: int = 0
 
 
 class Estimator:
@@ -119,12 +138,16 @@ class Estimator:
             "discarded": 0,
             "merged": 0,
             "loop_closures": 0,
+            "loop_closures_rejected": 0,
         }
         self._path: list[float] = []  # odometry path length (m) up to each processed frame
         self._born_since_search = False  # a landmark was born since the last revisit search
         self._rng = np.random.default_rng(config.seed)
         self.loop_closures: list[dict[str, object]] = []  # accepted closures
         self.closure_candidates: list[dict[str, object]] = []  # every candidate, judged
+        self.closure_events: list[dict[str, object]] = []  # accepted, reinforced, rejected
+        self._probation: list[_Probation] = []
+        self._lc_old_set = np.zeros(0, dtype=bool)
         self._lc_searches = 0
         self._lc_candidate: tuple[float, np.ndarray] | None = None  # (path, transform)
         # the odometry covariance in use, accumulated (loop-closure plausibility)
@@ -266,6 +289,9 @@ class Estimator:
         merged = self._merge(changed)
         removed, rejected = self._expire(frame.index, T_pred)
         removed = lc_removed + merged + removed
+        restored = self._review_closures(frame.index, T_pred, records, changed)
+        if restored:
+            removed = [j for j in removed if j not in set(restored)]
         t1 = time.perf_counter()
 
         if self._update_due(frame.index):
@@ -764,7 +790,8 @@ class Estimator:
             return []
         m = self.map
         radius = float(np.sqrt(self.d2_max * 2.0 * m.max_covariance_eig))
-        order = [j for j in sorted(changed) if m.is_active(j)]
+        locked = self._locked()
+        order = [j for j in sorted(changed) if m.is_active(j) and j not in locked]
         if not order:
             return []
         # a superset of each ball (``radius`` bounds |mu_j - mu_k| within the geometric gate)
@@ -814,6 +841,9 @@ class Estimator:
         and not ``j``), vectorised over the pairs; boolean (len(k),)."""
         m = self.map
         ok = (k != j) & (m.status[k] != DISCARDED)
+        locked = self._locked()
+        if locked:  # a closure on probation must stay reversible
+            ok &= ~np.isin(k, np.fromiter(locked, dtype=np.int64))
         if not ok.any():
             return ok
         j, k = j[ok], k[ok]
@@ -824,6 +854,10 @@ class Estimator:
         sem = np.einsum("nc,nc->n", a[j], a[k]) / (a[j].sum(axis=1) * a[k].sum(axis=1))
         ok[ok] = geo & (sem >= self.config.frontend.semantic_gate)
         return ok
+
+    def _locked(self) -> set[int]:
+        """Landmarks of closures on probation: no duplicate merge may touch them."""
+        return {j for pb in self._probation for _, j in pb.pairs}
 
     def _merge_pair(self, lose: int, keep: int) -> None:
         """Fold landmark ``lose`` into ``keep``: map, back-end, assignments."""
@@ -854,6 +888,8 @@ class Estimator:
         lc = self.config.loop_closure
         born, self._born_since_search = self._born_since_search, False
         if not lc.enabled or self._oracle or not born or len(self.frames) < 2:
+            return set(), []
+        if self._probation:  # one reversible closure at a time
             return set(), []
         m = self.map
         active = m.active_ids()
@@ -913,7 +949,10 @@ class Estimator:
         self._record_candidate(frame, res, outcome)
         if outcome is not Outcome.ACCEPTED:
             return set(), []
-        return self._close_loop(res)
+        self._lc_old_set = np.zeros(m.size, dtype=bool)
+        self._lc_old_set[dst] = True
+        self._lc_old_set[[j for _, j in res.pairs]] = False  # their hits prove nothing
+        return self._close_loop(res, frame)
 
     def _landmark_truth(self, j: int) -> int | None:
         """The ground-truth object most of landmark ``j``'s detections came from (diagnostics
@@ -958,14 +997,48 @@ class Estimator:
             self._lc_candidate = None
         return bool(same)
 
-    def _close_loop(self, corr: ClosureAssessment) -> tuple[set[int], list[int]]:
-        """Apply an accepted correction: the poses after the old landmarks were last seen
-        move by a share of it that grows with the path travelled (all of it from the first
-        recent landmark's birth on), the landmarks last seen there with their pose, each
-        recent landmark is merged into its old one, and the back-end is re-linearised at the
-        corrected estimate (:meth:`Backend.reinitialize`)."""
+    def _shift(
+        self, xi: np.ndarray, p_a: float, p_s: float, t_a: int, fixed: np.ndarray
+    ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], np.ndarray]:
+        """A correction ``Exp(xi)`` spread along the path: poses after frame ``t_a`` (path
+        ``p_a``) move by ``Exp(a xi)``, ``a`` growing from 0 at ``p_a`` to 1 at ``p_s`` and
+        staying 1 beyond; the active landmarks last seen after ``t_a`` (but ``fixed``) move
+        with the pose of their last sighting, in the front-end at once. Returns the moved
+        poses and landmark positions (for :meth:`Backend.reinitialize`) and the moved ids."""
         import gtsam
 
+        m = self.map
+
+        def corrections(path: np.ndarray) -> np.ndarray:
+            share = np.clip((path - p_a) / max(p_s - p_a, 1e-9), 0.0, 1.0)
+            return np.array([gtsam.Pose3.Expmap(a * xi).matrix() for a in share])
+
+        frames, T_all = self.backend.trajectory()
+        after = frames > t_a
+        C_pose = corrections(self._path_at(frames[after]))
+        poses = {int(f): C @ T for f, C, T in zip(frames[after], C_pose, T_all[after], strict=True)}
+        active = m.active_ids()
+        moving = active[(m.last_seen[active] > t_a) & ~np.isin(active, fixed)]
+        C_lm = corrections(self._path_at(m.last_seen[moving]))
+        p_back = self.backend.landmarks(moving) if len(moving) else np.zeros((0, 3))
+        p_new = np.einsum("nij,nj->ni", C_lm[:, :3, :3], p_back) + C_lm[:, :3, 3]
+        m.set_means(moving, p_new)
+        positions = {int(j): p for j, p in zip(moving, p_new, strict=True)}
+        return poses, positions, moving
+
+    def _close_loop(self, corr: ClosureAssessment, frame: int) -> tuple[set[int], list[int]]:
+        """Apply an accepted correction (docs/loop-closure.md "What an accepted correction
+        changes"): the poses after the old landmarks were last seen move by a share of it
+        that grows with the path travelled (all of it from the first recent landmark's birth
+        on), the landmarks last seen there with their pose (:meth:`_shift`), and the back-end
+        is re-linearised at the corrected estimate (:meth:`Backend.reinitialize`). Each recent
+        landmark is merged into its old one in the front-end; in the back-end, with
+        ``loop_closure.reversible``, the two stay and a robust identity factor joins them
+        (:meth:`Backend.add_identity`) until the closure is reinforced or rejected
+        (:meth:`_review_closures`), else the back-end merges them too."""
+        import gtsam
+
+        lc = self.config.loop_closure
         self.backend.update()  # what is pending (the update schedule) joins the estimate
         m = self.map
         src = np.asarray([i for i, _ in corr.pairs], dtype=np.int64)
@@ -974,36 +1047,224 @@ class Estimator:
         t_s = int(m.created[src].min())
         p_a, p_s = (float(v) for v in self._path_at(np.array([t_a, t_s])))
         xi = gtsam.Pose3.Logmap(gtsam.Pose3(corr.transform))
-
-        def share(path: np.ndarray) -> np.ndarray:
-            return np.clip((path - p_a) / max(p_s - p_a, 1e-9), 0.0, 1.0)
-
-        def corrections(path: np.ndarray) -> np.ndarray:
-            return np.array([gtsam.Pose3.Expmap(a * xi).matrix() for a in share(path)])
-
-        frames, T_all = self.backend.trajectory()
-        after = frames > t_a
-        C_pose = corrections(self._path_at(frames[after]))
-        poses = {int(f): C @ T for f, C, T in zip(frames[after], C_pose, T_all[after], strict=True)}
-        active = m.active_ids()
-        moving = active[(m.last_seen[active] > t_a) & ~np.isin(active, dst)]
-        C_lm = corrections(self._path_at(m.last_seen[moving]))
-        p_back = self.backend.landmarks(moving) if len(moving) else np.zeros((0, 3))
-        p_new = np.einsum("nij,nj->ni", C_lm[:, :3, :3], p_back) + C_lm[:, :3, 3]
-        m.set_means(moving, p_new)
-        positions = {int(j): p for j, p in zip(moving, p_new, strict=True)}
-        for i, j in corr.pairs:
-            self._merge_pair(i, j)
-            positions.pop(i, None)
-        self.backend.reinitialize(poses, positions)
+        old = self._lc_old_set
+        poses, positions, moving = self._shift(xi, p_a, p_s, t_a, dst)
+        number = len(self.loop_closures)
+        rec = dict(self.closure_candidates[-1])
+        rec["inliers"] = len(corr.pairs)
+        rec["number"] = number
+        if lc.reversible:
+            snaps = [self._provisional_merge(i, j) for i, j in corr.pairs]
+            handles = []
+            for (i, j), snap in zip(corr.pairs, snaps, strict=True):
+                S = m.cov[j] + np.asarray(snap["cov"]) + lc.slack * np.eye(3)
+                sigma = max(lc.identity_sigma, float(np.sqrt(np.trace(S) / 3.0)))
+                handles.append(self.backend.add_identity(i, j, sigma, lc.identity_kernel))
+            # the identities join iSAM2 with the re-linearisation at the corrected estimate
+            self.backend.reinitialize(poses, positions)
+            self._probation.append(
+                _Probation(
+                    number=number,
+                    frame=frame,
+                    pairs=list(corr.pairs),
+                    handles=handles,
+                    snaps=snaps,
+                    xi=xi,
+                    p_a=p_a,
+                    p_s=p_s,
+                    t_a=t_a,
+                    old=old,
+                )
+            )
+            rec["status"] = "probation"
+        else:
+            for i, j in corr.pairs:
+                self._merge_pair(i, j)
+                positions.pop(i, None)
+            self.backend.reinitialize(poses, positions)
+            rec["status"] = "merged"
         self._T_prev = self.backend.pose(self.frames[-1])
         self._P_prev = None  # the pose covariance comes from iSAM2 again
         self._revisit_due = True  # this frame's update reports the moved poses
         self.counts["loop_closures"] += 1
-        rec = dict(self.closure_candidates[-1])
-        rec["inliers"] = len(corr.pairs)
         self.loop_closures.append(rec)
+        self.closure_events.append({"frame": frame, "closure": number, "event": "accepted"})
         return set(moving.tolist()) | set(dst.tolist()), [int(i) for i in src]
+
+    # ------------------------------------------------------------------ reversible closures
+    def _provisional_merge(self, i: int, j: int) -> dict[str, object]:
+        """Fold recent landmark ``i`` into old landmark ``j`` in the front-end only (map,
+        assignments), keeping what :meth:`_unmerge` needs to take it back; the back-end keeps
+        ``L(i)`` and its factors."""
+        m = self.map
+        snap: dict[str, object] = {
+            "id": i,
+            "into": j,
+            "Lambda": m.Lambda[i].copy(),
+            "cov": m.cov[i].copy(),
+            "a": m.a[i].copy(),
+            "n": float(m.n[i]),
+            "status": int(m.status[i]),
+            "last_seen": int(m.last_seen[i]),
+            "last_seen_into": int(m.last_seen[j]),
+            "detections": list(m.detections[i]),
+            "votes": dict(self._gt_votes.get(i, {})),
+        }
+        m.merge(i, j)
+        m.flush()
+        moved = self._by_landmark.pop(i, [])
+        for key in moved:
+            self.assignment[key] = j
+        self._by_landmark.setdefault(j, []).extend(moved)
+        snap["moved"] = list(moved)
+        votes = self._gt_votes.setdefault(j, {})
+        for g, c in self._gt_votes.pop(i, {}).items():
+            votes[g] = votes.get(g, 0) + c
+        return snap
+
+    def _unmerge(self, snap: dict[str, object]) -> None:
+        """Undo :meth:`_provisional_merge`: ``i`` is a landmark again with the statistics it
+        had, ``j`` loses them; the detections ``i`` had point at ``i`` again. What ``j``
+        gathered since stays with ``j``."""
+        m = self.map
+        i, j = int(snap["id"]), int(snap["into"])  # type: ignore[call-overload]
+        Lam = np.asarray(snap["Lambda"])
+        m.Lambda[j] -= Lam
+        m.a[j] -= np.asarray(snap["a"]) - m.a0
+        m.n[j] -= float(snap["n"])  # type: ignore[arg-type]
+        gone = set(snap["detections"])  # type: ignore[call-overload]
+        m.detections[j] = [d for d in m.detections[j] if d not in gone]
+        m.cov[j] = np.linalg.inv(m.Lambda[j])
+        m.eta[j] = m.Lambda[j] @ m.mean[j]
+        p = self.backend.landmark(i)
+        m.Lambda[i] = Lam
+        m.cov[i] = np.linalg.inv(Lam)
+        m.mean[i] = p
+        m.eta[i] = Lam @ p
+        m.a[i] = np.asarray(snap["a"])
+        m.n[i] = float(snap["n"])  # type: ignore[arg-type]
+        m.status[i] = int(snap["status"])  # type: ignore[call-overload]
+        m.last_seen[i] = int(snap["last_seen"])  # type: ignore[call-overload]
+        m.detections[i] = list(snap["detections"])  # type: ignore[call-overload]
+        if m.status[i] == TENTATIVE:
+            m._tentative.add(i)  # the map's own bookkeeping of tentative landmarks
+        m.index.set(i, p)
+        moved = list(snap["moved"])  # type: ignore[call-overload]
+        keys = set(moved)
+        for key in moved:
+            self.assignment[key] = i
+        self._by_landmark[i] = moved
+        self._by_landmark[j] = [k for k in self._by_landmark.get(j, []) if k not in keys]
+        votes_i = dict(snap["votes"])  # type: ignore[call-overload]
+        votes_j = self._gt_votes.setdefault(j, {})
+        for g, c in votes_i.items():
+            votes_j[g] = votes_j.get(g, 0) - c
+        self._gt_votes[i] = votes_i
+
+    def _review_closures(
+        self,
+        frame: int,
+        T: np.ndarray,
+        records: Sequence[AssociationRecord],
+        changed: set[int],
+    ) -> list[int]:
+        """Reinforce or reject the closures on probation (docs/loop-closure.md "Reversible").
+        Evidence per frame (negative information): each old landmark that the corrected
+        pose ``T`` predicts well inside the sensor's view (80 % of its range) is a hit when a
+        detection of the frame is associated with it and a miss otherwise; the old landmarks
+        are those the search matched against, but the closure's own pairs. A closure is
+        rejected when, after ``probation_min_detections`` hits and misses, the hits are
+        fewer than ``reject_fraction`` of them, or when the back-end pulls its pairs apart
+        (the median whitened identity residual beyond ``identity_kernel``); it is reinforced
+        after ``probation_frames`` frames otherwise, and its pairs are merged in the
+        back-end. A rejection removes the identity factors, takes the front-end merges back
+        (:meth:`_unmerge`) and the correction off the estimate (:meth:`_shift` with
+        ``-xi``). Returns the landmarks made active again."""
+        if not self._probation:
+            return []
+        lc = self.config.loop_closure
+        m = self.map
+        seen_now = {
+            rec.landmark
+            for rec in records
+            if rec.decision is Decision.EXISTING and rec.landmark is not None
+        }
+        R, t = T[:3, :3], T[:3, 3]
+        restored: list[int] = []
+        for pb in list(self._probation):
+            if frame == pb.frame:
+                continue
+            ids = np.flatnonzero(pb.old & (m.status[: len(pb.old)] != DISCARDED))
+            if len(ids) and records:
+                p_body = (m.mean[ids] - t) @ R
+                rng = np.linalg.norm(p_body, axis=1)
+                if self.sensor is not None:
+                    vis = self.sensor.visible(p_body) & (rng <= 0.8 * self.sensor.max_range)
+                else:
+                    vis = rng <= 0.8 * self._max_range_seen
+                expected = ids[vis]
+                hit = int(np.isin(expected, np.fromiter(seen_now, dtype=np.int64)).sum())
+                pb.hits += hit
+                pb.misses += len(expected) - hit
+            live = [h for h in pb.handles if self.backend.has_factor(h)]
+            res = [self.backend.identity_residual(h) for h in live]
+            med = float(np.median(res)) if res else 0.0
+            seen = pb.hits + pb.misses
+            info = {"hits": pb.hits, "misses": pb.misses, "residual_median": med}
+            reason = None
+            if res and med > lc.identity_kernel:
+                reason = "the back-end pulls the pairs apart"
+            elif seen >= lc.probation_min_detections and pb.hits < lc.reject_fraction * seen:
+                reason = "the old landmarks the correction predicts are not seen"
+            if reason is not None:
+                restored += self._reject(pb, frame, reason, info, changed)
+            elif frame - pb.frame >= lc.probation_frames:
+                for i, j in pb.pairs:
+                    if self.backend.has_landmark(i) and m.is_active(j):
+                        self.backend.merge_landmark(i, j)
+                self._probation.remove(pb)
+                self.loop_closures[pb.number]["status"] = "reinforced"
+                self.closure_events.append(
+                    {"frame": frame, "closure": pb.number, "event": "reinforced", **info}
+                )
+        return restored
+
+    def _reject(
+        self,
+        pb: _Probation,
+        frame: int,
+        reason: str,
+        info: dict[str, object],
+        changed: set[int],
+    ) -> list[int]:
+        """Take a closure on probation back (:meth:`_review_closures`)."""
+        m = self.map
+        self.backend.update()
+        for h in pb.handles:
+            if self.backend.has_factor(h):
+                self.backend.remove_factor(h)
+        restored = []
+        for snap in pb.snaps:
+            i, j = int(snap["id"]), int(snap["into"])  # type: ignore[call-overload]
+            if m.is_active(j) and self.backend.has_landmark(i):
+                self._unmerge(snap)
+                restored.append(i)
+                changed.update((i, j))
+        m.refresh_max_eig()
+        old_ids = np.flatnonzero(pb.old)
+        poses, positions, moving = self._shift(-pb.xi, pb.p_a, pb.p_s, pb.t_a, old_ids)
+        self.backend.reinitialize(poses, positions)
+        changed.update(moving.tolist())
+        self._T_prev = self.backend.pose(self.frames[-1])
+        self._P_prev = None
+        self._revisit_due = True
+        self._probation.remove(pb)
+        self.counts["loop_closures_rejected"] += 1
+        self.loop_closures[pb.number]["status"] = "rejected"
+        self.closure_events.append(
+            {"frame": frame, "closure": pb.number, "event": "rejected", "reason": reason, **info}
+        )
+        return restored
 
     def _expire(self, frame: int, T: np.ndarray) -> tuple[list[int], list[tuple[int, int]]]:
         """Discard tentative landmarks past their timeout (DESIGN.md §2.7)."""
@@ -1095,6 +1356,7 @@ class Estimator:
                 "strategy": self.strategy.name,
                 "loop_closures": list(self.loop_closures),
                 "loop_closure_candidates": list(self.closure_candidates),
+                "loop_closure_events": list(self.closure_events),
                 "loop_closure_searches": self._lc_searches,
                 "calibration": calibration,
             },
