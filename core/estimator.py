@@ -251,6 +251,7 @@ class Estimator:
             )
         t0 = time.perf_counter()
         first = self._T_prev is None
+        n_cand, n_events = len(self.closure_candidates), len(self.closure_events)
         frame = self._calibrate_online(frame)
         lc_changed, lc_removed = (set(), []) if first else self._revisit(frame.index)
         T_pred = frame.odometry.T_prev_curr if first else self._T_prev @ frame.odometry.T_prev_curr
@@ -328,6 +329,10 @@ class Estimator:
             skipped_detections=frame.skipped_detections,
             backend_recoveries=self.backend.recoveries,
             rejected=tuple(rejected),
+            loop_closures=tuple(
+                [{"kind": "candidate", **c} for c in self.closure_candidates[n_cand:]]
+                + [{"kind": "event", **e} for e in self.closure_events[n_events:]]
+            ),
         )
 
     # ------------------------------------------------------------------ noise calibration

@@ -385,6 +385,10 @@ class StepResult:
     backend_recoveries: int = 0
     rejected: tuple[tuple[int, int], ...] = field(default_factory=tuple)
     """(frame, index) of earlier detections whose landmark was discarded in this step."""
+    loop_closures: tuple[dict[str, object], ...] = field(default_factory=tuple)
+    """The loop-closure records of this step (docs/loop-closure.md "Records"): each candidate
+    judged (``kind: "candidate"``) and each closure accepted, reinforced or rejected
+    (``kind: "event"``), as JSON-ready mappings."""
 
 
 class Sink(Protocol):

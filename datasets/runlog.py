@@ -113,9 +113,11 @@ __all__ = [
     "DEFAULT_CHUNK_SIZE",
     "DEFAULT_POSE_TOLERANCE",
     "DEFAULT_SNAPSHOT_EVERY",
+    "EVENT_SCHEMAS",
     "FOXGLOVE_SCHEMAS",
     "JSON_SCHEMAS",
     "LANDMARKS_TOPIC",
+    "LOOP_CLOSURES_TOPIC",
     "POSES_TOPIC",
     "RUNLOG_FORMAT_VERSION",
     "RUN_METADATA",
@@ -149,6 +151,7 @@ SCENE_CONVERGED_TOPIC: Final = "/bpda/scene_converged"
 TF_TOPIC: Final = "/tf"
 TRAJECTORY_TOPIC: Final = "/bpda/trajectory"
 TRAJECTORY_CONVERGED_TOPIC: Final = "/bpda/trajectory_converged"
+LOOP_CLOSURES_TOPIC: Final = "/bpda/loop_closures"
 
 JSON_SCHEMAS: Final[dict[str, str]] = {
     ASSOCIATIONS_TOPIC: "bpda.AssociationRecords",
@@ -158,6 +161,8 @@ JSON_SCHEMAS: Final[dict[str, str]] = {
     CONVERGED_TOPIC: "bpda.Converged",
 }
 """The run's JSON channels and their published schema (``datasets/schemas/<name>.json``)."""
+EVENT_SCHEMAS: Final[dict[str, str]] = {LOOP_CLOSURES_TOPIC: "bpda.LoopClosures"}
+"""JSON channels registered with their first message: only frames with an event have one."""
 FOXGLOVE_SCHEMAS: Final[dict[str, str]] = {
     SCENE_TOPIC: "foxglove.SceneUpdate",
     SCENE_CONVERGED_TOPIC: "foxglove.SceneUpdate",
@@ -916,8 +921,8 @@ class _LogEncoder:
         cid = self._channels.get(topic)
         if cid is not None:
             return cid
-        if topic in JSON_SCHEMAS:
-            name = JSON_SCHEMAS[topic]
+        if topic in JSON_SCHEMAS or topic in EVENT_SCHEMAS:
+            name = JSON_SCHEMAS.get(topic) or EVENT_SCHEMAS[topic]
             sid = self._mcap.register_schema(name, _SCHEMA_JSON, schema_bytes(name))
             cid = self._mcap.register_channel(topic, _MESSAGE_JSON, sid)
         else:
@@ -1014,6 +1019,20 @@ class _LogEncoder:
         if t % self.snapshot_every == 0:
             self._snapshot(t, ns)
         self._counts["rejected_later"] += len(result.rejected)
+        if result.loop_closures:  # docs/loop-closure.md "Records"
+            self._register(LOOP_CLOSURES_TOPIC)
+            self._add(
+                LOOP_CLOSURES_TOPIC,
+                _dumps(
+                    {
+                        "frame": t,
+                        "stamp": stamp,
+                        "records": [jsonable(r) for r in result.loop_closures],
+                    }
+                ),
+                ns,
+                t,
+            )
         self._add(
             TIMINGS_TOPIC,
             _dumps(
@@ -1413,6 +1432,7 @@ def _pack_step(r: StepResult, f: Frame) -> tuple[Any, ...]:
         r.skipped_detections,
         r.backend_recoveries,
         tuple(r.rejected),
+        tuple(r.loop_closures),
         f.index,
         f.stamp,
         f.odometry.T_prev_curr,
@@ -1434,7 +1454,8 @@ def _unpack_step(p: tuple[Any, ...]) -> tuple[StepResult, Frame]:
     (
         frame_no, stamp, T, rec_rows, rec_pos, cand_rows, lm_rows, lm_mean, lm_cov, lm_counts,
         removed, changed_frames, changed_poses, timings, skipped, recoveries, rejected,
-        f_index, f_stamp, odom_T, odom_cov, det_rows, det_pos, det_cov, det_probs, gt, f_skipped,
+        loop_closures, f_index, f_stamp, odom_T, odom_cov, det_rows, det_pos, det_cov, det_probs,
+        gt, f_skipped,
     ) = p  # fmt: skip
     cands = [Candidate(*row) for row in cand_rows]
     records = []
@@ -1476,6 +1497,7 @@ def _unpack_step(p: tuple[Any, ...]) -> tuple[StepResult, Frame]:
         skipped_detections=skipped,
         backend_recoveries=recoveries,
         rejected=rejected,
+        loop_closures=loop_closures,
     )
     detections = []
     for i, ((score, gt_lm, has_gt), probs) in enumerate(zip(det_rows, det_probs, strict=True)):
