@@ -462,6 +462,8 @@ def assess_closure(
     plausibility_probability: float = 0.999,
     clique_budget: int = 20_000,
     dst_radius: np.ndarray | None = None,
+    src_since: np.ndarray | None = None,
+    consistency_slack: float | None = None,
 ) -> ClosureAssessment | None:
     """Judge the best closure between recent landmarks (``src_*``) and old ones (``dst_*``,
     last seen at frames ``dst_since``) at the current pose ``T_world_body`` (module
@@ -470,7 +472,13 @@ def assess_closure(
     temporal test). ``dst_radius`` (m, per target) optionally bounds how far a target may be
     from its source (``loop_closure.drift_fraction``). ``d2_max`` gates a pair after the
     correction (3 dof); the plausibility of a pair and the consistency of two use
-    ``pair_probability``, the correction's plausibility ``plausibility_probability``."""
+    ``pair_probability``, the correction's plausibility ``plausibility_probability``.
+
+    The consistency of two pairs and the inlier gate after the correction use the landmarks'
+    covariances plus, with ``src_since`` (the frames the sources were born), each source's
+    drift since its birth (``J P_w J^T``, :func:`point_jacobian`: what the odometry can have
+    moved it relative to the other recent landmarks, wide: both sources' drifts count), plus
+    ``consistency_slack`` (m^2, isotropic; ``slack`` when not given)."""
     n_src = len(src_ids)
     if min(n_src, len(dst_ids)) < max(min_inliers, 2):
         return None
@@ -498,23 +506,31 @@ def assess_closure(
     need = max(min_inliers, int(np.ceil(min_inlier_fraction * n_src - 1e-9)))
     if len(np.unique(PI)) < min_inliers or len(np.unique(PJ)) < min_inliers:
         return None
+    c_slack = slack if consistency_slack is None else float(consistency_slack)
+    src_cov_c = src_cov
+    if src_since is not None:
+        uniq_s, inv_s = np.unique(np.asarray(src_since, dtype=np.int64), return_inverse=True)
+        P_src = drift.relative_world(uniq_s, T_world_body)[inv_s]
+        J_src = point_jacobian(src_mean, origin)
+        src_cov_c = src_cov + J_src @ P_src @ J_src.transpose(0, 2, 1)
     adj = consistency_graph(
         src_mean,
-        src_cov,
+        src_cov_c,
         dst_mean,
         dst_cov,
         PI,
         PJ,
         d2_max=float(chi2.ppf(pair_probability, 2)),
-        slack=slack,
+        slack=c_slack,
         max_yaw=max_yaw,
     )
     clique, exact = max_clique(adj, clique_budget)
     if len(clique) < min_inliers:
         return None
     a, b = src_mean[PI], dst_mean[PJ]
-    S_inv = np.linalg.inv(src_cov[PI] + dst_cov[PJ] + slack * np.eye(3))
-    lam = np.linalg.eigvalsh(src_cov[PI] + dst_cov[PJ] + slack * np.eye(3))[:, -1]
+    S_pairs = src_cov_c[PI] + dst_cov[PJ] + c_slack * np.eye(3)
+    S_inv = np.linalg.inv(S_pairs)
+    lam = np.linalg.eigvalsh(S_pairs)[:, -1]
     gate_radius = float(np.sqrt(d2_max * np.median(lam)))
     allowed = np.ones(len(PI), dtype=bool)
 
@@ -559,7 +575,7 @@ def assess_closure(
     P_w[3:, 3:] += slack * np.eye(3)
     P_fit = None
     if len(chosen) >= 2:
-        S_c = src_cov[PI[chosen]] + dst_cov[PJ[chosen]] + slack * np.eye(3)
+        S_c = S_pairs[chosen]
         P_fit = fit_covariance(a[chosen], S_c, origin)
     d2_c = correction_d2(psi, t, origin, P_w, P_fit)
     d2_c_max = float(chi2.ppf(plausibility_probability, 4))

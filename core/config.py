@@ -191,6 +191,12 @@ class LoopClosureConfig(_Section):
         description="chi-square probability (4 dof) within which the correction must lie "
         "under the odometry's drift since the matched landmarks were last seen",
     )
+    consistency_slack: float = Field(
+        0.002,
+        ge=0,
+        description="m^2 added to every landmark's covariance in the pairwise consistency and "
+        "the inlier gate, on top of each recent landmark's odometry drift since its birth",
+    )
     reversible: bool = Field(
         True,
         description="an accepted closure joins its pairs in the back-end by robust identity "

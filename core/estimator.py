@@ -943,6 +943,8 @@ class Estimator:
             plausibility_probability=lc.plausibility_probability,
             clique_budget=lc.clique_budget,
             dst_radius=radius,
+            src_since=m.created[src],
+            consistency_slack=lc.consistency_slack,
         )
         if res is None:
             return set(), []

@@ -1,6 +1,12 @@
 """Loop closure after drift: recognising a revisited place by the constellation of its
 landmarks (an extension of DESIGN.md §2; docs/loop-closure.md).
 
+The estimator judges candidate closures with :mod:`.closure_consistency` (plausibility under
+the accumulated drift, a pairwise-consistency maximum clique); this module keeps the planar
+fit both use (:func:`fit_yaw_translation`, :func:`yaw_matrix`) and :func:`find_correction`,
+the counting search the estimator used before, which accepted wrong corrections in dense
+fields of similar objects (docs/loop-closure.md, "History").
+
 The joint gate of DESIGN.md §2.1 compares a detection with the landmarks around its predicted
 world position. Once odometry has drifted farther than the gate is wide, a revisited object
 falls outside it and is born a second time: the loop is never closed, and the map stays at dead
