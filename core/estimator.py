@@ -1028,15 +1028,19 @@ class Estimator:
         return max(votes.items(), key=lambda kv: (kv[1], -kv[0]))[0]
 
     def _record_candidate(self, frame: int, res: ClosureAssessment, outcome: Outcome) -> None:
-        """Record a judged candidate closure (docs/loop-closure.md, "Records"); with ground
-        truth in the frames, how many of its pairs join one object."""
+        """Record a judged candidate closure (docs/loop-closure.md, "Records"): its scores,
+        where its pairs' landmarks were when it was judged (what the viewer draws) and, with
+        ground truth in the frames, which of its pairs join one object."""
+        m = self.map
         rec: dict[str, object] = {"frame": int(frame), **res.as_dict()}
         rec["outcome"] = outcome.value
+        rec["pair_positions"] = [[float(v) for v in (*m.mean[i], *m.mean[j])] for i, j in res.pairs]
         truth = [(self._landmark_truth(i), self._landmark_truth(j)) for i, j in res.pairs]
         known = [(a, b) for a, b in truth if a is not None and b is not None]
         if known:
             rec["pairs_true"] = sum(a == b for a, b in known)
             rec["pairs_known"] = len(known)
+            rec["pair_truth"] = [None if a is None or b is None else bool(a == b) for a, b in truth]
         self.closure_candidates.append(rec)
 
     def _confirmed_correction(

@@ -1949,6 +1949,7 @@ class _Index:
         self.rec_counts: dict[int, tuple[int, int, int, int]] = {}
         self.pose_msgs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.lm_msgs: dict[int, _LandmarkBlock] = {}
+        self.loop_closures: dict[int, list[dict[str, Any]]] = {}
         self.data_end = False
         self.stopped_at: int | None = None  # the scan stopped here at its frame limit
         self.damage: tuple[int, str, Cut] | None = None
@@ -2175,6 +2176,10 @@ class _Scanner:
     def _on_converged(self, raw: bytes) -> None:
         self.ix.converged = json.loads(raw)
 
+    def _on_loop_closures(self, raw: bytes) -> None:
+        msg = json.loads(raw)
+        self.ix.loop_closures[int(msg["frame"])] = list(msg["records"])
+
 
 # -- fast decoding of the bulky JSON channels ------------------------------------------------
 # The writer's compact JSON has a fixed shape; these patterns read its numbers with numpy's C
@@ -2303,6 +2308,7 @@ _DECODED: Final = {
     GT_POSES_TOPIC: _Scanner._on_gt_pose,
     GT_LANDMARKS_TOPIC: _Scanner._on_gt_landmarks,
     CONVERGED_TOPIC: _Scanner._on_converged,
+    LOOP_CLOSURES_TOPIC: _Scanner._on_loop_closures,
 }
 
 
@@ -2646,6 +2652,14 @@ class RunLog:
             "removed": int(removed),
             "pose_updates": int(self._pu_start[-1]),
         }
+
+    @property
+    def loop_closures(self) -> list[dict[str, Any]]:
+        """The ``/bpda/loop_closures`` records of the complete frames, in frame order: judged
+        candidates (``kind: "candidate"``) and closure events (``kind: "event"``,
+        docs/loop-closure.md "Records"); empty for a log without that channel."""
+        lc = self._ix.loop_closures
+        return [r for t in sorted(lc) if t < self.num_frames for r in lc[t]]
 
     @property
     def ground_truth_landmarks(self) -> tuple[GroundTruthLandmark, ...] | None:

@@ -34,6 +34,7 @@ import numpy as np
 from bpda_slam.core.config import Config, ConfigError, apply_dataset_settings
 from bpda_slam.core.types import LandmarkStatus
 
+from .closures import closure_html, closure_option
 from .evaluation import TABLE_ROWS
 from .inspector import (
     EMPTY_ASSOCIATION,
@@ -118,6 +119,10 @@ class ClientSession:
         self._det_options: dict[str, int] = {}
         self._amb_options: dict[str, tuple[int, int]] = {}
         self._amb_key: tuple[Any, ...] = ()
+        self._lc_options: dict[str, int] = {}
+        self._lc_key: tuple[Any, ...] = ()
+        self.closure_pick: int | None = None
+        """The loop-closure candidate picked from the list (index in the run's candidates)."""
         self._closed = False
         self._plots_due = False
         self._first_draw_at: float | None = None
@@ -177,7 +182,8 @@ class ClientSession:
             step=1,
             initial_value=0,
             marks=slider_marks(total, []),
-            hint="Scrub through the run; marks show frames with ambiguous decisions",
+            hint="Scrub through the run; marks show frames with ambiguous decisions and "
+            "loop-closure candidates (⟲: accepted)",
         )
         self.play = gui.add_button("Play", hint="Play / pause")
         self.speed = gui.add_dropdown("Speed (frames/s)", SPEEDS, initial_value="10")
@@ -202,6 +208,14 @@ class ClientSession:
             self.amb_list = gui.add_dropdown(
                 "Ambiguous", (NONE_OPTION,), hint="Every ambiguous decision of the run"
             )
+            self.lc_jump = gui.add_button_group("Loop closures", ("◀ candidate", "candidate ▶"))
+            self.lc_list = gui.add_dropdown(
+                "Closure candidates",
+                (NONE_OPTION,),
+                hint="Every candidate loop closure the run judged, accepted or not; its pairs "
+                "are drawn in the frame it was judged",
+            )
+            self.lc_html = gui.add_html(closure_html(None))
             self.assoc_html = gui.add_html(EMPTY_ASSOCIATION)
             self.landmark_html = gui.add_html(EMPTY_LANDMARK)
         self.tabs = tabs
@@ -214,6 +228,8 @@ class ClientSession:
         self.det_list.on_update(self._on_detection_list)
         self.amb_list.on_update(self._on_ambiguous_list)
         self.amb_sort.on_click(lambda e: self.worker.post(lambda: self._refresh_ambiguous(True)))
+        self.lc_list.on_update(self._on_closure_list)
+        self.lc_jump.on_click(lambda e: self._post_value(self._jump_closure, e.target.value))
 
     def _build_more_tabs(self) -> None:
         """The Re-run, Plots and Layers tabs: built after the first frame (each GUI element
@@ -260,6 +276,7 @@ class ClientSession:
                 "tentative": gui.add_checkbox("Tentative landmarks", f.tentative),
                 "detections": gui.add_checkbox("Detections and rays", f.detections),
                 "ghost": gui.add_checkbox("Previous run (ghost)", f.ghost),
+                "closures": gui.add_checkbox("Loop-closure pairs", f.closures),
             }
         for box in (self.tempering, self.backend_mode, self.strategy, self.alpha):
             box.on_update(self._on_toggle)
@@ -336,6 +353,12 @@ class ClientSession:
             return
         label = self.amb_list.value
         self.worker.post(lambda: self._pick_ambiguous(label))
+
+    def _on_closure_list(self, event: Any) -> None:
+        if event.client is None:
+            return
+        label = self.lc_list.value
+        self.worker.post(lambda: self._pick_closure(label))
 
     def _on_toggle(self, event: Any) -> None:
         if event.client is not None:
@@ -438,6 +461,34 @@ class ClientSession:
         if key is not None:
             self._select(key)
 
+    def _pick_closure(self, label: str) -> None:
+        """Show a candidate closure picked from the list: its frame, its pairs, its scores."""
+        k = self._lc_options.get(label)
+        cands = self.variant.model.closures.candidates()
+        if k is None or not 0 <= k < len(cands):
+            self.closure_pick = None
+            self.lc_html.content = closure_html(None)
+            return
+        self.closure_pick = k
+        self.lc_html.content = closure_html(cands[k])
+        self._set_follow(False)
+        self._goto(cands[k].frame)
+
+    def _jump_closure(self, label: str) -> None:
+        """The previous or next frame in which a candidate closure was judged."""
+        model = self.variant.model
+        target = next_event(model.closures.frames(), self._frame(), forward=label.endswith("▶"))
+        if target is None:
+            self.readout.content = self._readout(
+                self.last_view, note="no loop-closure candidate that way"
+            )
+            return
+        cands = model.closures.candidates()
+        self.closure_pick = next(k for k, c in enumerate(cands) if c.frame == target)
+        self.lc_html.content = closure_html(cands[self.closure_pick])
+        self._set_follow(False)
+        self._goto(target)
+
     def _select(self, key: tuple[int, int]) -> None:
         """Select detection ``(frame, index)`` (moving to its frame if needed)."""
         self.selection = key
@@ -484,6 +535,9 @@ class ClientSession:
         self.landmark_html.content = EMPTY_LANDMARK
         self._marks_key = ()
         self._amb_key = ()
+        self._lc_key = ()
+        self.closure_pick = None
+        self.lc_html.content = closure_html(None)
         if not new.model.finished:
             self._set_follow(True)
         self._refresh_slow(force=True)
@@ -500,6 +554,7 @@ class ClientSession:
             view = model.frame_view(frame)
             with self.client.atomic():
                 self.layers.draw(view)
+                self._draw_closures(view)
                 self._draw_ghost(frame)
                 self.last_view = view
                 self._update_detection_list(view)
@@ -532,6 +587,14 @@ class ClientSession:
         self.layers.set_ground_truth(inputs.ground_truth_positions(), inputs.ground_truth_landmarks)
         self._refresh_slow(force=True)
         self.ready.set()
+
+    def _draw_closures(self, view: FrameView) -> None:
+        """The pairs of the candidate closures judged before the shown frame; the panel
+        describes that candidate, or keeps the one picked from the list."""
+        here = self.variant.model.closures.at(view.shown)
+        self.layers.draw_closures(here)
+        if here:
+            self.lc_html.content = closure_html(here[-1])
 
     def _draw_ghost(self, frame: int) -> None:
         g = self.ghost
@@ -710,16 +773,21 @@ class ClientSession:
         total = max(model.total_frames, 1)
         if int(self.slider.max) != total - 1:
             self.slider.max = total - 1
-        events = sorted(set(model.ambiguous_frames()) | set(model.tempered_frames()))
-        key = (id(self.variant), total, len(events))
+        closures = model.closures
+        events = sorted(
+            set(model.ambiguous_frames()) | set(model.tempered_frames()) | set(closures.frames())
+        )
+        accepted = closures.accepted_frames()
+        key = (id(self.variant), total, len(events), len(accepted))
         if force or key != self._marks_key:
             self._marks_key = key
-            self._set_marks(slider_marks(total, events))
+            self._set_marks(slider_marks(total, events, labelled=[(f, "⟲") for f in accepted]))
         self.follow_box.visible = not model.finished and not getattr(model, "loading", False)
         if model.finished and self.follow:
             self.follow = False
             self.follow_box.value = False
         self._refresh_ambiguous(force)
+        self._refresh_closures(force)
         self._plots_due = True
         self._update_plots()
         self._refresh_rerun()
@@ -760,6 +828,23 @@ class ClientSession:
             labels.append(label)
         self.amb_list.options = tuple(labels)
         self.amb_list.label = f"Ambiguous ({len(model.index.ambiguous)})"
+
+    def _refresh_closures(self, force: bool = False) -> None:
+        """The list of candidate closures (docs/viewer.md "Loop closures")."""
+        cands = self.variant.model.closures.candidates()
+        key = (id(self.variant), len(cands), tuple(c.status for c in cands))
+        if not force and key == self._lc_key:
+            return
+        self._lc_key = key
+        self._lc_options = {}
+        labels = [NONE_OPTION]
+        for k, c in list(enumerate(cands))[:MAX_LIST]:
+            label = closure_option(k, c)
+            self._lc_options[label] = k
+            labels.append(label)
+        self.lc_list.options = tuple(labels)
+        taken = sum(c.outcome == "accepted" for c in cands)
+        self.lc_list.label = f"Closure candidates ({len(cands)}, {taken} accepted)"
 
     def _refresh_rerun(self) -> None:
         v = self.variant

@@ -27,6 +27,7 @@ copy every :data:`CHECKPOINT_EVERY` frames; the current pose is always exact.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections import Counter, OrderedDict
@@ -51,6 +52,8 @@ from bpda_slam.core.types import (
     StepResult,
 )
 from bpda_slam.datasets.status import FileStatus
+
+from .closures import ClosureIndex
 
 CHECKPOINT_EVERY = 32
 """Frames between full copies of the trajectory and landmark set in :class:`LiveRun`."""
@@ -149,6 +152,7 @@ class StepDelta:
     associations: tuple[AssociationRecord, ...]
     frontend_ms: float
     backend_ms: float
+    loop_closures: tuple[Mapping[str, Any], ...] = ()  # docs/loop-closure.md "Records"
 
 
 class DeltaEncoder:
@@ -186,6 +190,7 @@ class DeltaEncoder:
             associations=tuple(result.associations),
             frontend_ms=float(result.timings.frontend_ms),
             backend_ms=float(result.timings.backend_ms),
+            loop_closures=tuple(result.loop_closures),
         )
 
 
@@ -206,6 +211,13 @@ def _optional_ids(packed: Mapping[str, np.ndarray], name: str) -> list[int | Non
         None if none else j
         for j, none in zip(packed[name].tolist(), packed[name + "_none"].tolist(), strict=True)
     ]
+
+
+def _json_scalar(value: Any) -> Any:
+    """numpy scalars in a loop-closure record as their Python value."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"loop-closure record: {type(value).__name__} is not JSON-serialisable")
 
 
 def pack_deltas(deltas: Sequence[StepDelta]) -> dict[str, np.ndarray]:
@@ -272,6 +284,11 @@ def pack_deltas(deltas: Sequence[StepDelta]) -> dict[str, np.ndarray]:
         "cand_landmark": cand_lm,
         "cand_landmark_none": cand_lm_none,
         "cand_values": cand_values,
+        # the few loop-closure records as one JSON text (numbers round-trip exactly)
+        "loop_closures": np.frombuffer(
+            json.dumps([list(d.loop_closures) for d in deltas], default=_json_scalar).encode(),
+            dtype=np.uint8,
+        ),
     }
 
 
@@ -331,6 +348,8 @@ def unpack_deltas(packed: Mapping[str, np.ndarray]) -> list[StepDelta]:
             )
         )
         c0 += n_cand
+    raw = packed.get("loop_closures")
+    closures = json.loads(bytes(raw)) if raw is not None and len(raw) else None
     out = []
     m0 = s0 = r0 = a0 = 0
     for i, (frame, stamp, n_m, n_s, n_r, n_a) in enumerate(
@@ -357,6 +376,7 @@ def unpack_deltas(packed: Mapping[str, np.ndarray]) -> list[StepDelta]:
                 associations=tuple(recs[a0 : a0 + n_a]),
                 frontend_ms=fe_ms,
                 backend_ms=be_ms,
+                loop_closures=tuple(closures[i]) if closures is not None else (),
             )
         )
         m0, s0, r0, a0 = m0 + n_m, s0 + n_s, r0 + n_r, a0 + n_a
@@ -514,6 +534,7 @@ class RunModel(Protocol):
     config: dict[str, Any]
     strategy: str
     index: RunIndex
+    closures: ClosureIndex
     inputs: RunInputs
 
     @property
@@ -587,6 +608,7 @@ class LiveRun:
         self.config: dict[str, Any] = {}
         self.strategy = ""
         self.index = RunIndex()
+        self.closures = ClosureIndex()
         self.summary: RunSummary | None = None
         self.error: str | None = None
         self._metrics: dict[str, Any] | None = None
@@ -642,6 +664,7 @@ class LiveRun:
             self.class_names = tuple(class_names)
             self._total = int(total_frames)
             self.index = _new_index(config)
+            self.closures = ClosureIndex()
             self.started_at = time.perf_counter()
         self._notify()
 
@@ -691,6 +714,7 @@ class LiveRun:
             if any(r.tempered for r in d.associations):
                 self._tempered_frames.append(t)
             self.index.add_frame(t, d.associations)
+            self.closures.add(d.loop_closures)
             self._version += 1
         self._notify()
 
@@ -1059,6 +1083,7 @@ class LogRun:
         self.file_status: FileStatus | None = None if self.loading else log.status
         self._metrics: dict[str, Any] | None = log.metrics
         self._n = int(log.num_frames)
+        self.closures = ClosureIndex(getattr(log, "loop_closures", ()))
         self._online = np.asarray(log.online_trajectory)[:, :3, 3] if self._n else np.zeros((0, 3))
 
     def _load_whole(self) -> bool:

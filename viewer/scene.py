@@ -22,6 +22,7 @@ from bpda_slam.core.types import (
     SensorModel,
 )
 
+from .closures import ClosureCandidate, closure_segments
 from .model import Contribution, FrameView
 
 # ----------------------------------------------------------------------------- colours
@@ -66,6 +67,14 @@ HIGHLIGHT_COLOR = (255, 215, 0)
 CANDIDATE_COLOR = (255, 255, 255)
 FALSE_POSITIVE_COLOR = (20, 20, 20)
 FOV_COLOR = (190, 212, 232)
+CLOSURE_COLORS: dict[str, tuple[int, int, int]] = {
+    "accepted": (46, 204, 64),  # taken (and not taken back)
+    "rejected": (255, 65, 54),  # taken, then rejected on probation
+    "deferred": (255, 133, 27),  # unconfirmed or ambiguous: waiting for evidence
+    "refused": (170, 170, 170),  # implausible, too few pairs, too large a turn
+    "wrong_pair": (177, 13, 201),  # ground truth: the pair joins two different objects
+}
+"""Colours of loop-closure pairs by :attr:`ClosureCandidate.kind` (docs/viewer.md)."""
 GRID_MINOR = (232, 232, 232)
 GRID_MAJOR = (200, 200, 200)
 
@@ -322,6 +331,7 @@ class LayerFlags:
     tentative: bool = True
     detections: bool = True
     ghost: bool = True
+    closures: bool = True
 
 
 MAX_POLYLINE = 2000
@@ -578,6 +588,8 @@ class SceneLayers:
         self._ghost_pose: Any = None
         self._sel_nodes: list[Any] = []
         self._sel_rings = _Lines(scene, "/selection/ellipsoids", 2.5)
+        self._closures = _Lines(scene, "/loop_closures/pairs", 3.0)
+        self.closure_segments = 0  # segments drawn last (tests)
 
     # -- static layers -----------------------------------------------------------------
 
@@ -663,6 +675,7 @@ class SceneLayers:
         self._ghost_traj.show(flags.ghost)
         if self._ghost_pose is not None:
             self._ghost_pose.visible = flags.ghost
+        self._closures.show(flags.closures)
 
     # -- the estimate at the current frame ----------------------------------------------
 
@@ -713,6 +726,16 @@ class SceneLayers:
         self._rays.set(seg, col)
         self._rays.show(self.flags.detections)
         self._fps.show(self.flags.detections)
+
+    # -- loop closures ----------------------------------------------------------------------
+
+    def draw_closures(self, cands: Sequence[ClosureCandidate]) -> None:
+        """The pairs of ``cands`` as segments from the recent landmark to the old one, where
+        both were when the candidate was judged, coloured by its fate (:data:`CLOSURE_COLORS`)."""
+        seg, col = closure_segments(cands, CLOSURE_COLORS)
+        self.closure_segments = len(seg)
+        self._closures.set(seg, col)
+        self._closures.show(self.flags.closures)
 
     # -- ghost (the previous run) --------------------------------------------------------
 

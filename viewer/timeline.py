@@ -193,17 +193,23 @@ class PlayClock:
 
 
 def slider_marks(
-    total: int, events: Sequence[int], max_marks: int = MAX_MARKS
+    total: int,
+    events: Sequence[int],
+    max_marks: int = MAX_MARKS,
+    labelled: Sequence[tuple[int, str]] = (),
 ) -> tuple[float | tuple[float, str], ...]:
     """Marks for a frame slider: labelled ends plus one mark per event frame (ambiguous or
-    tempered decisions), thinned evenly to at most ``max_marks``."""
+    tempered decisions, loop-closure candidates), thinned evenly to at most ``max_marks``.
+    ``labelled`` marks (accepted loop closures) are always kept, with their label."""
     last = max(total - 1, 0)
-    ev = sorted({int(e) for e in events if 0 <= int(e) <= last})
+    named = {int(f): str(t) for f, t in labelled if 0 < int(f) < last}
+    ev = sorted({int(e) for e in events if 0 <= int(e) <= last} - set(named))
     if len(ev) > max_marks:
         step = len(ev) / max_marks
         ev = [ev[int(i * step)] for i in range(max_marks)]
     marks: list[float | tuple[float, str]] = [(0, "0")]
-    marks += [e for e in ev if e not in (0, last)]
+    plain: list[float | tuple[float, str]] = [e for e in ev if e not in (0, last)]
+    marks += sorted([*plain, *named.items()], key=lambda m: m[0] if isinstance(m, tuple) else m)
     if last > 0:
         marks.append((last, str(last)))
     return tuple(marks)
