@@ -310,7 +310,7 @@ def test_relative_pose_uncertainty_widens_only_old_landmarks(small) -> None:
     ids = m.active_ids()
     zw = m.mean[ids[:1]]
     radii = np.ones(1)
-    covs, wide = est._relative_gate(zw, radii)
+    covs, wide = est._relative_gate_covs(zw, radii)
     extra = np.trace(covs[ids] - m.cov[ids], axis1=1, axis2=2)
     recent = m.last_seen[ids] == est._last_frame
     assert recent.any() and (~recent).any()
@@ -328,7 +328,7 @@ def test_relative_pose_uncertainty_widens_only_old_landmarks(small) -> None:
     )
     for frame in list(small)[:100]:
         est1.step(frame)
-    covs1, _ = est1._relative_gate(zw, radii)
+    covs1, _ = est1._relative_gate_covs(zw, radii)
     old = ids[~recent][:3]
     np.testing.assert_allclose(
         covs[old] - m.cov[old], 4 * (covs1[old] - est1.map.cov[old]), rtol=1e-6
