@@ -226,6 +226,67 @@ class LoopClosureConfig(_Section):
     max_sources: int = Field(
         64, ge=2, description="recent landmarks considered per search (the most recently seen)"
     )
+    max_candidates: int = Field(
+        8,
+        ge=1,
+        description="old landmarks a recent one may pair with (the most plausible under the drift)",
+    )
+    pair_probability: float = Field(
+        0.99,
+        gt=0,
+        lt=1,
+        description="chi-square probability of a pair's plausibility under the drift (3 dof) "
+        "and of two pairs' consistency (2 dof) (:mod:`.closure_consistency`)",
+    )
+    plausibility_probability: float = Field(
+        0.999,
+        gt=0,
+        lt=1,
+        description="chi-square probability (4 dof) within which the correction must lie "
+        "under the odometry's drift since the matched landmarks were last seen",
+    )
+    consistency_slack: float = Field(
+        0.002,
+        ge=0,
+        description="m^2 added to every landmark's covariance in the pairwise consistency and "
+        "the inlier gate, on top of each recent landmark's odometry drift since its birth",
+    )
+    reversible: bool = Field(
+        True,
+        description="an accepted closure joins its pairs in the back-end by robust identity "
+        "factors and stays on probation (reinforced or rejected and taken back) instead of "
+        "merging them at once",
+    )
+    identity_sigma: float = Field(
+        0.05, gt=0, description="m, smallest standard deviation of an identity factor"
+    )
+    identity_kernel: float = Field(
+        3.0,
+        gt=0,
+        description="Geman-McClure width of an identity factor (whitened); a median residual "
+        "beyond it rejects the closure",
+    )
+    probation_frames: int = Field(
+        100, ge=1, description="frames after which an uncontradicted closure is reinforced"
+    )
+    probation_min_detections: int = Field(
+        20,
+        ge=1,
+        description="hits and misses (old landmarks seen or not where the correction "
+        "predicts them) needed before the hit fraction can reject a closure",
+    )
+    reject_fraction: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="a closure whose hits are fewer than this share of hits and misses is rejected",
+    )
+    clique_budget: int = Field(
+        20_000,
+        ge=100,
+        description="branch-and-bound expansions per maximum-clique search (beyond it the "
+        "largest clique found stands, recorded as inexact)",
+    )
 
 
 class BackendConfig(_Section):

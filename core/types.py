@@ -434,6 +434,10 @@ class StepResult:
     """The step's changes of tentative landmarks' existence (``landmarks.rule = existence``)."""
     sensor_statistics: ExistenceStatistics | None = None
     """The learned ``P_D``, clutter and birth rates after the step (rule = existence)."""
+    loop_closures: tuple[dict[str, object], ...] = field(default_factory=tuple)
+    """The loop-closure records of this step (docs/loop-closure.md "Records"): each candidate
+    judged (``kind: "candidate"``) and each closure accepted, reinforced or rejected
+    (``kind: "event"``), as JSON-ready mappings."""
 
 
 class Sink(Protocol):

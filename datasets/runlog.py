@@ -116,10 +116,12 @@ __all__ = [
     "DEFAULT_CHUNK_SIZE",
     "DEFAULT_POSE_TOLERANCE",
     "DEFAULT_SNAPSHOT_EVERY",
+    "EVENT_SCHEMAS",
     "EXISTENCE_TOPIC",
     "FOXGLOVE_SCHEMAS",
     "JSON_SCHEMAS",
     "LANDMARKS_TOPIC",
+    "LOOP_CLOSURES_TOPIC",
     "POSES_TOPIC",
     "RUNLOG_FORMAT_VERSION",
     "RUN_METADATA",
@@ -155,6 +157,7 @@ SCENE_CONVERGED_TOPIC: Final = "/bpda/scene_converged"
 TF_TOPIC: Final = "/tf"
 TRAJECTORY_TOPIC: Final = "/bpda/trajectory"
 TRAJECTORY_CONVERGED_TOPIC: Final = "/bpda/trajectory_converged"
+LOOP_CLOSURES_TOPIC: Final = "/bpda/loop_closures"
 
 JSON_SCHEMAS: Final[dict[str, str]] = {
     ASSOCIATIONS_TOPIC: "bpda.AssociationRecords",
@@ -165,6 +168,8 @@ JSON_SCHEMAS: Final[dict[str, str]] = {
     EXISTENCE_TOPIC: "bpda.Existence",
 }
 """The run's JSON channels and their published schema (``datasets/schemas/<name>.json``)."""
+EVENT_SCHEMAS: Final[dict[str, str]] = {LOOP_CLOSURES_TOPIC: "bpda.LoopClosures"}
+"""JSON channels registered with their first message: only frames with an event have one."""
 FOXGLOVE_SCHEMAS: Final[dict[str, str]] = {
     SCENE_TOPIC: "foxglove.SceneUpdate",
     SCENE_CONVERGED_TOPIC: "foxglove.SceneUpdate",
@@ -979,8 +984,8 @@ class _LogEncoder:
         cid = self._channels.get(topic)
         if cid is not None:
             return cid
-        if topic in JSON_SCHEMAS:
-            name = JSON_SCHEMAS[topic]
+        if topic in JSON_SCHEMAS or topic in EVENT_SCHEMAS:
+            name = JSON_SCHEMAS.get(topic) or EVENT_SCHEMAS[topic]
             sid = self._mcap.register_schema(name, _SCHEMA_JSON, schema_bytes(name))
             cid = self._mcap.register_channel(topic, _MESSAGE_JSON, sid)
         else:
@@ -1081,6 +1086,20 @@ class _LogEncoder:
             self._add(
                 EXISTENCE_TOPIC,
                 _existence_json(t, stamp, result.existence, result.sensor_statistics),
+                ns,
+                t,
+            )
+        if result.loop_closures:  # docs/loop-closure.md "Records"
+            self._register(LOOP_CLOSURES_TOPIC)
+            self._add(
+                LOOP_CLOSURES_TOPIC,
+                _dumps(
+                    {
+                        "frame": t,
+                        "stamp": stamp,
+                        "records": [jsonable(r) for r in result.loop_closures],
+                    }
+                ),
                 ns,
                 t,
             )
@@ -1485,6 +1504,7 @@ def _pack_step(r: StepResult, f: Frame) -> tuple[Any, ...]:
         r.skipped_detections,
         r.backend_recoveries,
         tuple(r.rejected),
+        tuple(r.loop_closures),
         f.index,
         f.stamp,
         f.odometry.T_prev_curr,
@@ -1508,8 +1528,8 @@ def _unpack_step(p: tuple[Any, ...]) -> tuple[StepResult, Frame]:
     (
         frame_no, stamp, T, rec_rows, rec_pos, cand_rows, lm_rows, lm_mean, lm_cov, lm_counts,
         removed, changed_frames, changed_poses, timings, skipped, recoveries, rejected,
-        f_index, f_stamp, odom_T, odom_cov, det_rows, det_pos, det_cov, det_probs, gt, f_skipped,
-        existence_rows, statistics,
+        loop_closures, f_index, f_stamp, odom_T, odom_cov, det_rows, det_pos, det_cov, det_probs,
+        gt, f_skipped, existence_rows, statistics,
     ) = p  # fmt: skip
     cands = [Candidate(*row) for row in cand_rows]
     records = []
@@ -1553,6 +1573,7 @@ def _unpack_step(p: tuple[Any, ...]) -> tuple[StepResult, Frame]:
         rejected=rejected,
         existence=tuple(ExistenceUpdate(*row) for row in existence_rows),
         sensor_statistics=None if statistics is None else ExistenceStatistics(*statistics),
+        loop_closures=loop_closures,
     )
     detections = []
     for i, ((score, gt_lm, has_gt), probs) in enumerate(zip(det_rows, det_probs, strict=True)):
@@ -2014,6 +2035,7 @@ class _Index:
         self.rec_counts: dict[int, tuple[int, int, int, int]] = {}
         self.pose_msgs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.lm_msgs: dict[int, _LandmarkBlock] = {}
+        self.loop_closures: dict[int, list[dict[str, Any]]] = {}
         self.data_end = False
         self.stopped_at: int | None = None  # the scan stopped here at its frame limit
         self.damage: tuple[int, str, Cut] | None = None
@@ -2242,6 +2264,10 @@ class _Scanner:
     def _on_converged(self, raw: bytes) -> None:
         self.ix.converged = json.loads(raw)
 
+    def _on_loop_closures(self, raw: bytes) -> None:
+        msg = json.loads(raw)
+        self.ix.loop_closures[int(msg["frame"])] = list(msg["records"])
+
 
 # -- fast decoding of the bulky JSON channels ------------------------------------------------
 # The writer's compact JSON has a fixed shape; these patterns read its numbers with numpy's C
@@ -2376,6 +2402,7 @@ _DECODED: Final = {
     GT_POSES_TOPIC: _Scanner._on_gt_pose,
     GT_LANDMARKS_TOPIC: _Scanner._on_gt_landmarks,
     CONVERGED_TOPIC: _Scanner._on_converged,
+    LOOP_CLOSURES_TOPIC: _Scanner._on_loop_closures,
 }
 
 
@@ -2717,6 +2744,14 @@ class RunLog:
             "removed": int(removed),
             "pose_updates": int(self._pu_start[-1]),
         }
+
+    @property
+    def loop_closures(self) -> list[dict[str, Any]]:
+        """The ``/bpda/loop_closures`` records of the complete frames, in frame order: judged
+        candidates (``kind: "candidate"``) and closure events (``kind: "event"``,
+        docs/loop-closure.md "Records"); empty for a log without that channel."""
+        lc = self._ix.loop_closures
+        return [r for t in sorted(lc) if t < self.num_frames for r in lc[t]]
 
     @property
     def ground_truth_landmarks(self) -> tuple[GroundTruthLandmark, ...] | None:
