@@ -114,3 +114,26 @@ def test_a_wrong_closure_is_rejected_and_taken_back(kernel: float, reason: str) 
     ), out.extra["loop_closures"]
     assert len(out.landmarks) <= len(pts) + 2
     assert revisit_error(out, frames, lap) < 0.3
+
+
+def test_an_undone_merge_restores_both_landmarks() -> None:
+    """:meth:`Estimator._unmerge` gives both landmarks back what they had before the
+    provisional merge: information, soft count and the existence evidence
+    (docs/design-existence.md §4), whatever the confirmation rule."""
+    frames, _, _ = grid_world(0, jitter=0.6)
+    est = Estimator(apply_overrides(Config(), {"loop_closure.enabled": True}), ("pole",))
+    for f in frames[:200]:
+        est.step(f)
+    m = est.map
+    active = [int(k) for k in m.active_ids()]
+    i, j = active[-1], active[0]
+    fields = ("Lambda", "n", "log_odds", "hit_evidence", "sightings")
+    before = {
+        (k, name): np.array(getattr(m, name)[k], copy=True) for k in (i, j) for name in fields
+    }
+    assert before[(i, "hit_evidence")] != 0.0  # the merge moves existence evidence
+    snap = est._provisional_merge(i, j)
+    assert m.n[j] > before[(j, "n")] and m.log_odds[j] != before[(j, "log_odds")]
+    est._unmerge(snap)
+    for (k, name), value in before.items():
+        np.testing.assert_allclose(getattr(m, name)[k], value, rtol=1e-9, atol=1e-9, err_msg=name)
