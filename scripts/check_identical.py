@@ -13,14 +13,16 @@ The jobs (``--victoria-park`` adds the real Victoria Park run, which takes minut
 - ``bpda-slam run sim:office``, ``sim:clutter`` and ``sim:loop?frames=600``, each with
   ``--export``, ``--metrics-json`` and ``--log``;
 - ``bpda-slam convert sim:office --format ros2 --out BAG`` and ``bpda-slam run BAG --ros2``
-  with the same three outputs.
+  with the same three outputs;
+- ``bpda-slam convert sim:office --format scenario --out FILE`` and ``bpda-slam run FILE``
+  with the same three outputs (the scenario writer and reader).
 
 What counts as identical:
 
 - exports and metrics JSON: every value equal (floats exactly, NaN equal to NaN) except the
   fields that measure time (:data:`TIMING_KEYS`, and any key ending in ``_ms``, ``_ms_p50``,
   ``_ms_p95`` or ``_ms_per_frame``);
-- converted files (the ROS 2 bag): byte for byte;
+- converted files (the ROS 2 bag, the scenario file): byte for byte;
 - run logs: equal through the reader ``bpda_slam.datasets.runlog``: metadata (timing fields
   aside), the file status (its byte counts aside: they include the compressed timings),
   counts, topics and message counts, stamps, online and converged trajectories,
@@ -118,6 +120,7 @@ JOBS: tuple[Job, ...] = (
     Job("clutter", "sim:clutter"),
     Job("loop600", "sim:loop?frames=600"),
     Job("ros2-office", "sim:office", convert_format="ros2", run_args=("--ros2",)),
+    Job("scenario-office", "sim:office", convert_format="scenario"),
     Job("victoria-park", "victoria-park", slow=True),
 )
 
