@@ -72,36 +72,29 @@ are in ``extra``).
 from __future__ import annotations
 
 import enum
-import io
 import itertools
 import math
 import os
 import re
-import struct
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Final
+from typing import Any, Final
 
-import lz4.frame
 import numpy as np
 import yaml
 import zstandard
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Header, McapRecord, Message, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Channel, McapRecord, Message, Schema
 from mcap_ros2.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
 from bpda_slam.core.types import Detection, Frame, Odometry, SensorModel, is_spd
 
 from .base import InMemoryDataset
-from .status import Cut, FileStatus, TruncatedWarning
+from .mcap_io import Damage, file_records, header_profile, read_summary
+from .status import FileStatus, TruncatedWarning
 
 __all__ = [
     "DETECTIONS_TYPE",
@@ -136,25 +129,10 @@ MIN_VARIANCE: Final = 1e-12
 ``max(MIN_VARIANCE, DIFFERENCE_RTOL * max|Sigma_k|)``, far above the cancellation error."""
 DIFFERENCE_RTOL: Final = 1e-10
 
-_MAGIC: Final = b"\x89MCAP0\r\n"
-_RECORD_SIZE_LIMIT: Final = 4 << 30
 _COV3_INDEX: Final = (0, 1, 2, 6, 7, 8, 12, 13, 14)  # top-left 3x3 of a row-major 6x6
 _PERMUTE: Final = np.block(
     [[np.zeros((3, 3)), np.eye(3)], [np.eye(3), np.zeros((3, 3))]]
 )  # (x, y, z, rx, ry, rz) <-> (rx, ry, rz, x, y, z); its own inverse
-# Whatever mcap, zstandard or lz4 raise on bytes that are cut short or corrupt.
-_DECODE_ERRORS: Final = (
-    McapError,
-    EOFError,
-    ValueError,  # includes mcap's CRCValidationError and UnicodeDecodeError
-    OSError,
-    RuntimeError,  # lz4.frame
-    IndexError,
-    KeyError,
-    MemoryError,
-    struct.error,  # a record header cut short
-    zstandard.ZstdError,
-)
 
 
 # --------------------------------------------------------------------------------------------
@@ -373,175 +351,9 @@ def _storage(path: Path) -> list[_StorageFile]:
     return files
 
 
-@dataclass(frozen=True)
-class _Damage:
-    """The bytes of a storage file could not be decoded from ``offset`` on."""
-
-    file: str
-    offset: int
-    size: int | None
-    cause: str
-    recovered: int = 0  # messages recovered from a cut chunk
-    cut: Cut = Cut.FILE_ENDS
-
-    def describe(self) -> str:
-        of = f" of {self.size}" if self.size is not None else ""
-        rec = f"; {self.recovered} messages recovered from the cut chunk" if self.recovered else ""
-        return (
-            f"{self.file}: truncated or damaged at byte offset {self.offset}{of} "
-            f"({self.cause}){rec}"
-        )
-
-
-def _read_exact(stream: IO[bytes], n: int) -> bytes:
-    parts = []
-    while n > 0:
-        b = stream.read(n)
-        if not b:
-            break
-        parts.append(b)
-        n -= len(b)
-    return b"".join(parts)
-
-
-def _inner_records(payload: bytes) -> list[McapRecord]:
-    """The complete schemas, channels and messages at the start of a cut chunk's payload."""
-    records: list[McapRecord] = []
-    p = 0
-    while p + 9 <= len(payload):
-        opcode = payload[p]
-        length = int.from_bytes(payload[p + 1 : p + 9], "little")
-        if p + 9 + length > len(payload):
-            break
-        s = ReadDataStream(io.BytesIO(payload[p + 9 : p + 9 + length]))
-        try:
-            if opcode == Opcode.MESSAGE:
-                records.append(Message.read(s, length))
-            elif opcode == Opcode.CHANNEL:
-                records.append(Channel.read(s))
-            elif opcode == Opcode.SCHEMA:
-                records.append(Schema.read(s))
-        except _DECODE_ERRORS:
-            break
-        p += 9 + length
-    return records
-
-
-def _cut_chunk(body: bytes) -> list[McapRecord]:
-    """The complete records at the start of a chunk whose body was cut short."""
-    pos = 28  # message_start_time, message_end_time, uncompressed_size (u64), crc (u32)
-    if len(body) < pos + 4:
-        return []
-    n = int.from_bytes(body[pos : pos + 4], "little")
-    try:
-        compression = body[pos + 4 : pos + 4 + n].decode()
-    except UnicodeDecodeError:
-        return []
-    pos += 4 + n + 8  # the u64 length of the (cut) compressed records
-    if pos > len(body):
-        return []
-    data = body[pos:]
-    try:
-        if compression == "zstd":
-            payload = zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        elif compression == "lz4":
-            payload = lz4.frame.LZ4FrameDecompressor().decompress(data)
-        elif compression == "":
-            payload = data
-        else:
-            return []
-    except _DECODE_ERRORS:
-        return []
-    return _inner_records(payload)
-
-
-def _records(sf: _StorageFile) -> Iterator[McapRecord | _Damage]:
-    """The records of one storage file in order (chunks opened), ending with a
-    :class:`_Damage` when the bytes stop making sense; complete records of a cut chunk are
-    recovered first. Stops at DataEnd (the summary section is not needed)."""
-    label = str(sf.path)
-    try:
-        raw = open(sf.path, "rb")  # noqa: SIM115 - closed in the finally below
-    except OSError as exc:
-        raise Ros2BagError(label, f"cannot open: {exc.strerror or exc}") from exc
-    size: int | None = None
-    stream: IO[bytes] = raw
-    try:
-        if sf.file_compressed:
-            stream = zstandard.ZstdDecompressor().stream_reader(raw)  # type: ignore[assignment]
-        else:
-            size = os.fstat(raw.fileno()).st_size
-        try:
-            head = _read_exact(stream, len(_MAGIC))
-        except _DECODE_ERRORS as exc:
-            raise Ros2BagError(label, f"cannot decompress: {exc}") from exc
-        if head != _MAGIC:
-            if len(head) < len(_MAGIC) and _MAGIC.startswith(head):
-                yield _Damage(label, 0, size, f"only {len(head)} bytes, the MCAP magic is cut")
-                return
-            raise Ros2BagError(label, f"not an MCAP file (it starts with {head[:8]!r})")
-        offset = len(_MAGIC)
-        while True:
-            try:
-                prefix = _read_exact(stream, 9)
-                if len(prefix) == 0:
-                    yield _Damage(
-                        label,
-                        offset,
-                        size,
-                        "the file ends before the MCAP footer",
-                        0,
-                        Cut.NO_FOOTER,
-                    )
-                    return
-                if len(prefix) < 9:
-                    yield _Damage(label, offset, size, "incomplete record header")
-                    return
-                opcode = prefix[0]
-                length = int.from_bytes(prefix[1:], "little")
-                limit = _RECORD_SIZE_LIMIT if size is None else size - offset - 9
-                if length > limit:
-                    body = _read_exact(stream, max(0, min(limit, _RECORD_SIZE_LIMIT)))
-                else:
-                    body = _read_exact(stream, length)
-            except _DECODE_ERRORS as exc:
-                yield _Damage(label, offset, size, f"cannot decompress ({exc})", 0, Cut.CORRUPT)
-                return
-            if len(body) < length:
-                recovered = _cut_chunk(body) if opcode == Opcode.CHUNK else []
-                yield from recovered
-                n = sum(isinstance(r, Message) for r in recovered)
-                yield _Damage(label, offset, size, "incomplete record", n)
-                return
-            try:
-                records = _parse_record(opcode, body)
-            except _DECODE_ERRORS as exc:
-                why = f"corrupt record ({exc or type(exc).__name__})"
-                yield _Damage(label, offset, size, why, 0, Cut.CORRUPT)
-                return
-            if records is None:  # DataEnd or Footer: the data section is complete
-                return
-            yield from records
-            offset += 9 + length
-    finally:
-        raw.close()
-
-
-def _parse_record(opcode: int, body: bytes) -> list[McapRecord] | None:
-    s = ReadDataStream(io.BytesIO(body))
-    if opcode == Opcode.CHUNK:
-        return breakup_chunk(Chunk.read(s), validate_crc=True)
-    if opcode == Opcode.MESSAGE:
-        return [Message.read(s, len(body))]
-    if opcode == Opcode.CHANNEL:
-        return [Channel.read(s)]
-    if opcode == Opcode.SCHEMA:
-        return [Schema.read(s)]
-    if opcode == Opcode.HEADER:
-        return [Header.read(s)]
-    if opcode in (Opcode.DATA_END, Opcode.FOOTER):
-        return None
-    return []  # indexes, attachments, metadata, statistics: not needed
+def _records(sf: _StorageFile) -> Iterator[McapRecord | Damage]:
+    """The records of one storage file in order up to DataEnd (:func:`.mcap_io.file_records`)."""
+    return file_records(sf.path, zstd_file=sf.file_compressed, error=Ros2BagError)
 
 
 def is_ros2_bag(path: str | os.PathLike[str]) -> bool:
@@ -553,23 +365,8 @@ def is_ros2_bag(path: str | os.PathLike[str]) -> bool:
         if (p / "metadata.yaml").exists():
             return True
         found = sorted(p.glob("*.mcap"), key=lambda f: _natural_key(f.name))
-        return bool(found) and _profile(found[0]) == "ros2"
-    return _profile(p) == "ros2"
-
-
-def _profile(path: Path) -> str | None:
-    """The MCAP header's profile, or None when the file is not an MCAP file."""
-    try:
-        with open(path, "rb") as f:
-            if f.read(len(_MAGIC)) != _MAGIC:
-                return None
-            prefix = f.read(9)
-            if len(prefix) < 9 or prefix[0] != Opcode.HEADER:
-                return None
-            body = f.read(min(int.from_bytes(prefix[1:], "little"), 1 << 16))
-        return Header.read(ReadDataStream(io.BytesIO(body))).profile
-    except (OSError, *_DECODE_ERRORS):
-        return None
+        return bool(found) and header_profile(found[0]) == "ros2"
+    return header_profile(p) == "ros2"
 
 
 # --------------------------------------------------------------------------------------------
@@ -607,7 +404,7 @@ class _Scan:
     label: str
     topics: dict[str, dict[str, int]] = field(default_factory=dict)  # name -> type -> count
     messages: dict[str, list[_Raw]] = field(default_factory=dict)
-    damage: _Damage | None = None
+    damage: Damage | None = None
 
     def topic_infos(self) -> list[TopicInfo]:
         return _topic_infos(self.topics)
@@ -634,7 +431,7 @@ def _scan(
         schemas: dict[int, Schema] = {}
         channels: dict[int, _Channel] = {}
         for record in _records(sf):
-            if isinstance(record, _Damage):
+            if isinstance(record, Damage):
                 scan.damage = record
                 return scan
             if isinstance(record, Schema):
@@ -671,8 +468,8 @@ def _summary_topics(sf: _StorageFile) -> dict[str, dict[str, int]] | None:
         return None
     try:
         with open(sf.path, "rb") as f:
-            summary = SeekingReader(f, record_size_limit=None).get_summary()
-    except (OSError, *_DECODE_ERRORS):
+            summary = read_summary(f, None)
+    except OSError:
         return None
     if summary is None or summary.statistics is None or not summary.channels:
         return None

@@ -31,11 +31,9 @@ checks (:func:`_trusted`). Tests compare every shortcut with the reference it re
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import math
 import os
-import struct
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -46,17 +44,10 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Final, TypeVar
 
-import lz4.frame
 import numpy as np
-import zstandard
 from jsonschema import Draft202012Validator
 from jsonschema.exceptions import ValidationError, best_match
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, DataEnd, McapRecord, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.records import Channel, DataEnd, McapRecord, Message, Metadata, Schema
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
 from mcap.writer import Writer as McapWriter
 
@@ -71,7 +62,8 @@ from bpda_slam.core.types import (
 )
 
 from .base import InMemoryDataset
-from .status import RUN_METADATA, SUMMARY_METADATA, Cut, FileStatus, TruncatedWarning
+from .mcap_io import MAGIC, Damage, RecordStream, read_summary
+from .status import RUN_METADATA, SUMMARY_METADATA, FileStatus, TruncatedWarning
 
 __all__ = [
     "CHANNEL_SCHEMAS",
@@ -128,21 +120,7 @@ DEFAULT_CHUNK_SIZE: Final = 1 << 20
 """Uncompressed bytes per MCAP chunk: a truncated file loses at most about this much at its end
 (less: the reader recovers the complete compressed blocks of a cut chunk)."""
 
-_MAGIC: Final = b"\x89MCAP0\r\n"
 _COMPRESSIONS: Final = {CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE}
-# Whatever mcap, zstandard or lz4 raise on bytes that are cut short or corrupt.
-_DECODE_ERRORS: Final = (
-    McapError,
-    EOFError,
-    ValueError,  # includes mcap's CRCValidationError and UnicodeDecodeError
-    OSError,
-    RuntimeError,  # lz4.frame
-    IndexError,
-    KeyError,
-    MemoryError,
-    zstandard.ZstdError,
-    struct.error,
-)
 
 _T = TypeVar("_T")
 
@@ -892,66 +870,6 @@ def write_scenario(
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _Damage:
-    """The byte stream could not be decoded from ``offset`` on."""
-
-    offset: int
-    cause: str
-    recovered: int = 0  # messages recovered from the cut chunk
-    cut: Cut = Cut.CORRUPT
-
-
-def _partial_chunk_records(raw: bytes) -> list[McapRecord]:
-    """The complete records at the start of a chunk record cut short (``raw`` starts at its
-    opcode): decompress what is there and keep every whole schema, channel and message."""
-    if len(raw) < 9 or raw[0] != Opcode.CHUNK:
-        return []
-    if 9 + int.from_bytes(raw[1:9], "little") <= len(raw):
-        return []  # the record is complete, so the damage is corruption: trust nothing in it
-    body = raw[9:]
-    pos = 28  # message_start_time, message_end_time, uncompressed_size (u64), crc (u32)
-    try:
-        n = int.from_bytes(body[pos : pos + 4], "little")
-        compression = body[pos + 4 : pos + 4 + n].decode()
-        pos += 4 + n
-        if pos + 8 > len(body):
-            return []
-        data = body[pos + 8 :]  # after the u64 length of the (cut) compressed records
-        if compression == "zstd":
-            payload = zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        elif compression == "lz4":
-            payload = lz4.frame.LZ4FrameDecompressor().decompress(data)
-        elif compression == "":
-            payload = data
-        else:
-            return []
-    except _DECODE_ERRORS:
-        return []
-    readers: dict[int, Callable[[ReadDataStream, int], McapRecord]] = {
-        Opcode.MESSAGE: Message.read,
-        Opcode.CHANNEL: lambda s, _n: Channel.read(s),
-        Opcode.SCHEMA: lambda s, _n: Schema.read(s),
-    }
-    records: list[McapRecord] = []
-    p = 0
-    while p + 9 <= len(payload):
-        opcode = payload[p]
-        length = int.from_bytes(payload[p + 1 : p + 9], "little")
-        if p + 9 + length > len(payload):
-            break
-        read = readers.get(opcode)
-        if read is not None:
-            try:
-                records.append(
-                    read(ReadDataStream(io.BytesIO(payload[p + 9 : p + 9 + length])), length)
-                )
-            except _DECODE_ERRORS:
-                break
-        p += 9 + length
-    return records
-
-
 class ScenarioReader:
     """Streams the frames of a scenario file (DESIGN.md §6), validating as it goes.
 
@@ -978,17 +896,17 @@ class ScenarioReader:
             self._file: IO[bytes] = open(self.path, "rb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
             raise ScenarioError(self._label, f"cannot open: {exc.strerror or exc}") from exc
-        head = self._file.read(len(_MAGIC))
-        if head != _MAGIC:
+        head = self._file.read(len(MAGIC))
+        if head != MAGIC:
             self._file.close()
-            if len(head) < len(_MAGIC) and _MAGIC.startswith(head):
+            if len(head) < len(MAGIC) and MAGIC.startswith(head):
                 raise ScenarioError(
                     self._label,
                     f"truncated: only {len(head)} bytes, the MCAP magic is not complete",
                 )
             raise ScenarioError(
                 self._label,
-                f"not an MCAP file (it starts with {head!r}, not the MCAP magic {_MAGIC!r})",
+                f"not an MCAP file (it starts with {head!r}, not the MCAP magic {MAGIC!r})",
             )
         self._summary_topics = self._read_summary_topics()
         self._file.seek(0)
@@ -1021,8 +939,8 @@ class ScenarioReader:
         self._ready: deque[Frame] = deque()
         self._data_end = False
         self._done = False
-        self._offset = 0
-        self._records = self._record_stream()
+        self._stream = RecordStream(self._file, self._size, self._label)
+        self._records = iter(self._stream)
 
         if self._summary_topics is not None:
             for topic in (ODOMETRY_TOPIC, DETECTIONS_TOPIC):
@@ -1056,7 +974,7 @@ class ScenarioReader:
     @property
     def bytes_read(self) -> int:
         """Bytes of the file decoded so far (for progress reports)."""
-        return self._offset
+        return self._stream.offset
 
     @property
     def size(self) -> int:
@@ -1091,55 +1009,17 @@ class ScenarioReader:
     def _read_summary_topics(self) -> frozenset[str] | None:
         """Channel topics listed in the summary section, or ``None`` when the file has no
         (readable) summary or it does not repeat the channels."""
-        try:
-            self._file.seek(-len(_MAGIC), io.SEEK_END)
-            if self._file.read(len(_MAGIC)) != _MAGIC:
-                return None
-            self._file.seek(0)
-            summary = SeekingReader(self._file, record_size_limit=self._size).get_summary()
-        except _DECODE_ERRORS:
-            return None
+        summary = read_summary(self._file, self._size, check_end_magic=True)
         if summary is None or not summary.channels:
             return None
         return frozenset(c.topic for c in summary.channels.values())
-
-    def _record_stream(self) -> Iterator[McapRecord | _Damage]:
-        """Records in file order (chunks opened), ending with a :class:`_Damage` when the bytes
-        stop making sense; complete records of a cut chunk are recovered first."""
-        records = StreamReader(self._file, emit_chunks=True, record_size_limit=self._size).records
-        while True:
-            try:
-                record = next(records)
-                inner = (
-                    breakup_chunk(record, validate_crc=True)
-                    if isinstance(record, Chunk)
-                    else [record]
-                )
-            except StopIteration:
-                return
-            except _DECODE_ERRORS as exc:
-                offset = self._offset
-                if offset >= self._size:
-                    cause, cut = "the file ends before the MCAP footer", Cut.NO_FOOTER
-                else:
-                    detail = str(exc) or type(exc).__name__
-                    cause = f"incomplete or corrupt record ({detail})"
-                    cut = self._cut_at(offset)
-                self._file.seek(offset)
-                recovered = _partial_chunk_records(self._file.read())
-                yield from recovered
-                n_messages = sum(isinstance(r, Message) for r in recovered)
-                yield _Damage(offset, cause, n_messages, cut)
-                return
-            self._offset = self._file.tell()
-            yield from inner
 
     def _pump(self) -> bool:
         """Process one record; False when the stream is exhausted."""
         if self._done:
             return False
         item = next(self._records, None)
-        if item is None or isinstance(item, _Damage):
+        if item is None or isinstance(item, Damage):
             self._finish(item)
             return False
         self._process(item)
@@ -1556,7 +1436,7 @@ class ScenarioReader:
             )
             self._next_emit += 1
 
-    def _finish(self, damage: _Damage | None) -> None:
+    def _finish(self, damage: Damage | None) -> None:
         """End of the byte stream: final checks, release the remaining frames."""
         if damage is not None and self._data_end:
             damage = None  # only the summary section after DataEnd is damaged: data complete
@@ -1630,15 +1510,6 @@ class ScenarioReader:
         if RUN_METADATA in self._run_records and SUMMARY_METADATA not in self._run_records:
             return FileStatus.interrupted(self._next_emit, self._size, self._expected_frames())
         return FileStatus.complete(self._next_emit, self._size)
-
-    def _cut_at(self, offset: int) -> Cut:
-        """Whether the record at ``offset`` runs past the end of the file (cut) or is whole
-        but cannot be decoded (damaged)."""
-        self._file.seek(offset)
-        head = self._file.read(9)
-        if len(head) < 9 or offset + 9 + int.from_bytes(head[1:], "little") > self._size:
-            return Cut.FILE_ENDS
-        return Cut.CORRUPT
 
 
 def iter_scenario(path: str | os.PathLike[str]) -> ScenarioReader:
