@@ -61,9 +61,9 @@ from bpda_slam.core.types import (
     is_spd,
 )
 
-from .base import InMemoryDataset
-from .mcap_io import MAGIC, Damage, RecordStream, read_summary
-from .status import RUN_METADATA, SUMMARY_METADATA, FileStatus, TruncatedWarning
+from ..base import InMemoryDataset
+from ..mcap_io import MAGIC, Damage, RecordStream, read_summary
+from ..status import RUN_METADATA, SUMMARY_METADATA, FileStatus, TruncatedWarning
 
 __all__ = [
     "CHANNEL_SCHEMAS",
