@@ -92,9 +92,9 @@ from scipy.spatial.transform import Rotation
 
 from bpda_slam.core.types import Detection, Frame, Odometry, SensorModel, is_spd
 
-from .base import InMemoryDataset
-from .mcap_io import Damage, file_records, header_profile, read_summary
-from .status import FileStatus, TruncatedWarning
+from ..base import InMemoryDataset
+from ..mcap_io import Damage, file_records, header_profile, read_summary
+from ..status import FileStatus, TruncatedWarning
 
 __all__ = [
     "DETECTIONS_TYPE",
