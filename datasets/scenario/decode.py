@@ -12,12 +12,7 @@ import numpy as np
 from jsonschema import Draft202012Validator
 from jsonschema.exceptions import ValidationError, best_match
 
-from bpda_slam.core.types import (
-    Detection,
-    GroundTruthLandmark,
-    Odometry,
-    SensorModel,
-)
+from bpda_slam.core.types import Detection, GroundTruthLandmark, Odometry, SensorModel
 
 from .format import (
     CHANNEL_SCHEMAS,
@@ -34,17 +29,8 @@ from .format import (
     SkippedDetection,
     load_schema,
 )
-from .numeric import (
-    _is_spd_flat,
-    _T_from_quat,
-    _trusted,
-)
-from .validate import (
-    _describe,
-    _field_of,
-    _is_number,
-    _validator,
-)
+from .numeric import _is_spd_flat, _T_from_quat, _trusted
+from .validate import _describe, _field_of, _is_number, _validator
 
 
 class _MessageDecoder:

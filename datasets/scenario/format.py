@@ -26,9 +26,7 @@ from typing import Any, Final
 from jsonschema import Draft202012Validator
 from mcap.writer import CompressionType
 
-from bpda_slam.core.types import (
-    SensorModel,
-)
+from bpda_slam.core.types import SensorModel
 
 from ..status import TruncatedWarning
 

@@ -9,12 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from bpda_slam.core.types import (
-    Detection,
-    Frame,
-    GroundTruthLandmark,
-    SensorModel,
-)
+from bpda_slam.core.types import Detection, Frame, GroundTruthLandmark, SensorModel
 
 from .format import FORMAT_VERSION
 from .numeric import _quat_from_T

@@ -12,9 +12,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from bpda_slam.core.types import (
-    is_spd,
-)
+from bpda_slam.core.types import is_spd
 
 from .format import QUATERNION_NORM_TOLERANCE, SPD_SYMMETRY_RTOL
 

@@ -31,12 +31,7 @@ from typing import IO, Any
 import numpy as np
 from mcap.records import Channel, DataEnd, McapRecord, Message, Metadata, Schema
 
-from bpda_slam.core.types import (
-    Detection,
-    Frame,
-    GroundTruthLandmark,
-    Odometry,
-)
+from bpda_slam.core.types import Detection, Frame, GroundTruthLandmark, Odometry
 
 from ..base import InMemoryDataset
 from ..mcap_io import MAGIC, Damage, RecordStream, read_summary

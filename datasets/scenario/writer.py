@@ -13,12 +13,7 @@ import numpy as np
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
 from mcap.writer import Writer as McapWriter
 
-from bpda_slam.core.types import (
-    Dataset,
-    Frame,
-    GroundTruthLandmark,
-    SensorModel,
-)
+from bpda_slam.core.types import Dataset, Frame, GroundTruthLandmark, SensorModel
 
 from ..base import InMemoryDataset
 from .format import (
