@@ -178,10 +178,18 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
-@pytest.mark.parametrize("package", ["bpda_slam.app.bench", "bpda_slam.app.service"])
+@pytest.mark.parametrize(
+    "package",
+    [
+        "bpda_slam.app.bench",
+        "bpda_slam.app.service",
+        "bpda_slam.datasets.scenario",
+        "bpda_slam.datasets.ros2",
+    ],
+)
 def test_package_modules_import_each_other_without_a_circle(package: str) -> None:
-    """Within app/bench and app/service every import, lazy ones included, points one way: a
-    module never imports one that imports it back."""
+    """Within app/bench, app/service, datasets/scenario and datasets/ros2 every import, lazy
+    ones included, points one way: a module never imports one that imports it back."""
     folder = ROOT.joinpath(*package.split(".")[1:])
     names = {module_name(ROOT, p): p for p in folder.rglob("*.py")}
     graph: dict[str, set[str]] = {}

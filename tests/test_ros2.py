@@ -1,4 +1,4 @@
-"""Tests of the ROS 2 bag reader (``datasets/ros2.py``, docs/ros2.md).
+"""Tests of the ROS 2 bag reader (``datasets/ros2/``, docs/ros2.md).
 
 Every bag here is written with ``rosbags`` (an implementation independent of the
 ``mcap-ros2-support`` decoder the reader uses), with the vision_msgs 4.x message definitions
