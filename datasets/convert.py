@@ -16,10 +16,10 @@ makes such inputs on purpose, so that an estimator's robustness to them can be m
 What a file cannot carry is dropped and reported (:attr:`ConvertReport.notes`): the estimator
 settings a built-in data set states about its data (``InMemoryDataset.settings``; a scenario
 file has no place for them, so a converted file is run with the defaults), and the detections a
-reader skipped as malformed. A ROS 2 bag (:mod:`.ros2_write`) carries the odometry as absolute
+reader skipped as malformed. A ROS 2 bag (:mod:`.ros2.write`) carries the odometry as absolute
 poses; the steps whose covariance the reader cannot recover by difference are counted.
 
-Reading a bag written by :func:`.ros2_write.write_ros2_bag` back keeps its class order, its
+Reading a bag written by :func:`.ros2.write.write_ros2_bag` back keeps its class order, its
 ground-truth ids, poses and landmarks (the ``bpda.ros2_bag`` metadata record and
 ``/ground_truth/pose``), so ``scenario -> bag -> scenario`` returns the same frames.
 """
@@ -84,7 +84,7 @@ class OutputFormat(enum.Enum):
     """What :func:`convert` writes."""
 
     SCENARIO = "scenario"  # DESIGN.md §6 scenario file
-    ROS2 = "ros2"  # ROS 2 bag, one .mcap file (datasets/ros2_write.py)
+    ROS2 = "ros2"  # ROS 2 bag, one .mcap file (datasets/ros2/write.py)
 
 
 @dataclass(frozen=True)
@@ -206,7 +206,7 @@ def _is_bag(path: str) -> bool:
 
 def open_source(source: str | os.PathLike[str], ros2: Mapping[str, Any] | None = None) -> Dataset:
     """Open ``source`` as :func:`~.registry.open_dataset` does; a bag written by
-    :func:`.ros2_write.write_ros2_bag` is read with its recorded class order and ground truth
+    :func:`.ros2.write.write_ros2_bag` is read with its recorded class order and ground truth
     (module docstring). ``ros2``: keyword arguments of :func:`~.ros2.read_ros2_bag`."""
     from .registry import open_dataset
 
@@ -221,7 +221,7 @@ def open_source(source: str | os.PathLike[str], ros2: Mapping[str, Any] | None =
 
         return read_scenario(spec)
     from .ros2 import read_ros2_bag
-    from .ros2_write import bag_facts, read_ground_truth_poses
+    from .ros2.write import bag_facts, read_ground_truth_poses
 
     facts = bag_facts(spec)
     options: dict[str, Any] = {}
@@ -303,7 +303,7 @@ def convert(
 
         write_scenario(scaled, out)
     else:
-        from .ros2_write import odometry_recoverability, write_ros2_bag
+        from .ros2.write import odometry_recoverability, write_ros2_bag
 
         write_ros2_bag(scaled, out)
         ok, steps = odometry_recoverability(scaled)

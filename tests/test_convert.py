@@ -1,5 +1,5 @@
 """Tests of the converter (``datasets/convert.py``) and the ROS 2 bag writer
-(``datasets/ros2_write.py``): files read back hold exactly the scaled covariances, the same
+(``datasets/ros2/write.py``): files read back hold exactly the scaled covariances, the same
 frames and the same ground truth; bags read back equal the scenario; bad input is rejected with
 the file and field named; the bag's messages decode with an independent CDR implementation."""
 
@@ -28,7 +28,7 @@ from bpda_slam.datasets.convert import (
 )
 from bpda_slam.datasets.registry import open_dataset
 from bpda_slam.datasets.ros2 import is_ros2_bag
-from bpda_slam.datasets.ros2_write import (
+from bpda_slam.datasets.ros2.write import (
     DETECTIONS_TOPIC,
     GT_POSE_TOPIC,
     ODOM_TOPIC,

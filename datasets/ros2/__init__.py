@@ -72,8 +72,9 @@ The modules, one concern each: :mod:`.common` (message types, tolerances, the er
 :mod:`.covariance` (ROS <-> GTSAM covariances), :mod:`.storage` (storage files and their
 records), :mod:`.scan` (one pass: topics and raw messages), :mod:`.decode` (one topic's
 messages), :mod:`.odometry`, :mod:`.tf` (static transforms), :mod:`.detections` and
-:mod:`.reader` (:func:`read_ros2_bag`). ``_adjoint``, ``_usable`` and ``_class_probs`` are
-re-exported outside ``__all__`` for the bag writer and the tests, as are the tolerances.
+:mod:`.reader` (:func:`read_ros2_bag`); :mod:`.write` writes a data set as a bag this reader
+reads back. ``_adjoint``, ``_usable`` and ``_class_probs`` are re-exported outside ``__all__``
+for the tests, as are the tolerances.
 """
 
 from .common import (

@@ -1,4 +1,5 @@
-"""Write a data set as a ROS 2 bag that :mod:`.ros2` reads back (DESIGN.md §1, §6; docs/ros2.md).
+"""Write a data set as a ROS 2 bag that :mod:`bpda_slam.datasets.ros2` reads back (DESIGN.md
+§1, §6; docs/ros2.md).
 
 The bag is one MCAP file with the ``ros2`` profile and CDR messages, written with
 ``mcap-ros2-support`` from the message definition texts below (as ``ros2 bag record`` stores
@@ -48,13 +49,9 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from bpda_slam.core.geometry import T_from_quat, quat_from_T
 from bpda_slam.core.types import Dataset, Frame, GroundTruthLandmark
 
-from .ros2 import (
-    DETECTIONS_TYPE,
-    ODOMETRY_TYPE,
-    _adjoint,
-    _usable,
-    tangent_to_ros_pose_covariance,
-)
+from .common import DETECTIONS_TYPE, ODOMETRY_TYPE
+from .covariance import _adjoint, tangent_to_ros_pose_covariance
+from .odometry import _usable
 
 __all__ = [
     "BAG_METADATA",
