@@ -30,7 +30,7 @@ F1_TIE = 0.002
 #: closeness to the current default.
 ATE_TIE = 0.02
 ATE_TIE_ABS = 0.001
-#: The alpha range reported is where F1 stays within this of its best (issue #7).
+#: The alpha range reported is where F1 stays within this of its best.
 F1_BAND = 0.02
 
 

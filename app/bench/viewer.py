@@ -1,4 +1,4 @@
-"""``bpda-slam bench-viewer LOG``: the viewer's start-up, scrub and re-run times (issue #5).
+"""``bpda-slam bench-viewer LOG``: the viewer's start-up, scrub and re-run times.
 
 Three measurements of one run log, in one run, on this machine:
 

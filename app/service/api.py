@@ -1,5 +1,5 @@
 """``bpda-slam serve``: an HTTP API over run logs and runs, an index page, and the browser viewer
-beside it (issue #6; the reference is ``docs/service.md``, the interactive one ``/docs``).
+beside it (the reference is ``docs/service.md``, the interactive one ``/docs``).
 
 Everything is under ``/api`` and documented by the generated OpenAPI (``/openapi.json``):
 

@@ -1,4 +1,4 @@
-"""The service's logs directory (issue #6, ``docs/service.md``): safe log names, the listing,
+"""The service's logs directory (``docs/service.md``): safe log names, the listing,
 atomic never-overwriting uploads, and a run log's frames and association records as JSON.
 
 Every file the service shows lives directly in one directory. A **log name** is the file's

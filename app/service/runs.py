@@ -1,4 +1,4 @@
-"""The service's job runner (issue #6, ``docs/service.md``): runs started over HTTP, each in
+"""The service's job runner (``docs/service.md``): runs started over HTTP, each in
 its own worker process, at most ``max_runs`` at once, the rest queued in order.
 
 A run's state is ``queued`` -> ``running`` -> ``done`` | ``failed`` | ``cancelled``. The worker

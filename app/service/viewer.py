@@ -1,4 +1,4 @@
-"""The viewer beside the service (issue #6, ``docs/service.md``): one browser-viewer process
+"""The viewer beside the service (``docs/service.md``): one browser-viewer process
 (``bpda_slam.viewer.serve_log``, viser) on the viewer port, showing one run log at a time.
 
 ``POST /api/logs/{name}/open`` asks :class:`ViewerManager` to show a log: when another log is
