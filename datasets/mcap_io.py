@@ -13,9 +13,12 @@ Two record streams:
 - :func:`file_records`: the record framing read directly, so a file compressed as a whole
   (rosbag2's ``compression_mode: file``) streams through zstd; stops at DataEnd.
 
-The rest are the pieces both use: :data:`DECODE_ERRORS`, :func:`partial_chunk_records`,
-:func:`cut_chunk_records`, :func:`decompress_partial`, :func:`read_summary`,
-:func:`header_profile`.
+The rest are the pieces they share: :data:`DECODE_ERRORS`, :func:`partial_chunk_records`,
+:func:`cut_chunk_records` (and :func:`cut_chunk_payload`, the bytes it reads them from),
+:func:`decompress_chunk`, :func:`decompress_partial`, :func:`read_summary`,
+:func:`header_profile`, and :class:`ClosingContext` (a reader or writer as a context manager).
+The run-log reader indexes chunks by byte position, so it takes the compression and recovery
+pieces but walks the records itself.
 """
 
 from __future__ import annotations
@@ -23,10 +26,12 @@ from __future__ import annotations
 import io
 import os
 import struct
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Final
+from types import TracebackType
+from typing import IO, Final, Self
 
 import lz4.frame
 import zstandard
@@ -44,9 +49,12 @@ __all__ = [
     "DECODE_ERRORS",
     "MAGIC",
     "RECORD_PREFIX",
+    "ClosingContext",
     "Damage",
     "RecordStream",
+    "cut_chunk_payload",
     "cut_chunk_records",
+    "decompress_chunk",
     "decompress_partial",
     "file_records",
     "header_profile",
@@ -101,6 +109,25 @@ class Damage:
             f"{self.file}: truncated or damaged at byte offset {self.offset}{of} "
             f"({self.cause}){rec}"
         )
+
+
+class ClosingContext:
+    """``with reader_or_writer as x:`` closes it at the end of the block, however the block
+    ends; the class that mixes this in defines ``close``."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
 
 
 def read_exact(stream: IO[bytes], n: int) -> bytes:
@@ -159,22 +186,54 @@ def inner_records(payload: bytes) -> list[McapRecord]:
     return records
 
 
-def cut_chunk_records(body: bytes) -> list[McapRecord]:
-    """The complete records at the start of a chunk whose body (after opcode and length) was
-    cut short: decompress what is there and keep every whole schema, channel and message."""
+def cut_chunk_payload(body: bytes) -> bytes | None:
+    """What the records of a chunk whose body (after opcode and length) was cut short
+    decompress to, as far as their compressed blocks are whole; ``None`` when the chunk's
+    header is cut or nothing decompresses."""
     pos = _CHUNK_COMPRESSION_AT
     if len(body) < pos + 4:
-        return []
+        return None
     n = int.from_bytes(body[pos : pos + 4], "little")
     try:
         compression = body[pos + 4 : pos + 4 + n].decode()
     except UnicodeDecodeError:
-        return []
+        return None
     pos += 4 + n + 8  # the u64 length of the (cut) compressed records
     if pos > len(body):
-        return []
-    payload = decompress_partial(compression, body[pos:])
+        return None
+    return decompress_partial(compression, body[pos:])
+
+
+def cut_chunk_records(body: bytes) -> list[McapRecord]:
+    """The complete records at the start of a chunk whose body (after opcode and length) was
+    cut short: decompress what is there and keep every whole schema, channel and message."""
+    payload = cut_chunk_payload(body)
     return [] if payload is None else inner_records(payload)
+
+
+_THREAD: Final = threading.local()
+
+
+def _zstd() -> zstandard.ZstdDecompressor:
+    """This thread's zstd decompressor: a ``ZstdDecompressor`` is not safe to share between
+    threads (shared, concurrent reads of a valid log came out damaged or crashed)."""
+    dz = getattr(_THREAD, "zstd", None)
+    if dz is None:
+        dz = _THREAD.zstd = zstandard.ZstdDecompressor()
+    return dz
+
+
+def decompress_chunk(compression: str, raw: bytes | memoryview, size: int) -> bytes:
+    """The records of a whole chunk compressed with ``compression`` (``size``: their length
+    uncompressed, as the chunk states it); raises ``ValueError`` for an unknown compression
+    and one of :data:`DECODE_ERRORS` for bytes that do not decompress."""
+    if compression == "zstd":
+        return _zstd().decompress(raw, max_output_size=max(size, 1))
+    if compression == "lz4":
+        return lz4.frame.decompress(bytes(raw))
+    if compression == "":
+        return bytes(raw)
+    raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
 def partial_chunk_records(raw: bytes) -> list[McapRecord]:

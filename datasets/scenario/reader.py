@@ -25,7 +25,6 @@ import warnings
 from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
-from types import TracebackType
 from typing import IO, Any
 
 import numpy as np
@@ -34,7 +33,7 @@ from mcap.records import Channel, DataEnd, McapRecord, Message, Metadata, Schema
 from bpda_slam.core.types import Detection, Frame, GroundTruthLandmark, Odometry
 
 from ..base import InMemoryDataset
-from ..mcap_io import MAGIC, Damage, RecordStream, read_summary
+from ..mcap_io import MAGIC, ClosingContext, Damage, RecordStream, read_summary
 from ..status import RUN_METADATA, SUMMARY_METADATA, FileStatus
 from .decode import _MessageDecoder
 from .format import (
@@ -52,7 +51,7 @@ from .format import (
 )
 
 
-class ScenarioReader(_MessageDecoder):
+class ScenarioReader(_MessageDecoder, ClosingContext):
     """Streams the frames of a scenario file (DESIGN.md §6), validating as it goes.
 
     Iterate it (once) for :class:`~bpda_slam.core.types.Frame` objects in order; :attr:`header`
@@ -174,17 +173,6 @@ class ScenarioReader(_MessageDecoder):
     def close(self) -> None:
         self._done = True
         self._file.close()
-
-    def __enter__(self) -> ScenarioReader:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # -- byte level ---------------------------------------------------------------------
 

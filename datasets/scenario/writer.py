@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from types import TracebackType
 from typing import IO, Any
 
 import numpy as np
@@ -16,6 +15,7 @@ from mcap.writer import Writer as McapWriter
 from bpda_slam.core.types import Dataset, Frame, GroundTruthLandmark, SensorModel
 
 from ..base import InMemoryDataset
+from ..mcap_io import ClosingContext
 from .format import (
     _COMPRESSIONS,
     CHANNEL_SCHEMAS,
@@ -59,7 +59,7 @@ def _library_id() -> str:
 # --------------------------------------------------------------------------------------------
 
 
-class ScenarioWriter:
+class ScenarioWriter(ClosingContext):
     """Writes a scenario incrementally, one frame at a time (DESIGN.md §6).
 
     ``output`` is a path, a binary stream, or an already started ``mcap.writer.Writer`` owned
@@ -218,17 +218,6 @@ class ScenarioWriter:
             self._mcap.finish()
         if self._file is not None:
             self._file.close()
-
-    def __enter__(self) -> ScenarioWriter:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 def write_scenario(
