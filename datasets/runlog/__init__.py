@@ -66,6 +66,7 @@ from bpda_slam.core.geometry import quat_from_R_rows as _quat_one  # noqa: F401
 from bpda_slam.core.geometry import quats_from_Rs as _quat_xyzw  # noqa: F401
 
 from ..mcap_io import MAGIC as _MAGIC  # noqa: F401
+from ..status import RUN_METADATA, SUMMARY_METADATA
 from .decode import _parse_landmarks as _parse_landmarks
 from .decode import _parse_poses as _parse_poses
 from .encode import _ellipsoids as _ellipsoids
@@ -84,11 +85,9 @@ from .format import (
     LANDMARKS_TOPIC,
     LOOP_CLOSURES_TOPIC,
     POSES_TOPIC,
-    RUN_METADATA,
     RUNLOG_FORMAT_VERSION,
     SCENE_CONVERGED_TOPIC,
     SCENE_TOPIC,
-    SUMMARY_METADATA,
     TF_TOPIC,
     TIMINGS_TOPIC,
     TRAJECTORY_CONVERGED_TOPIC,
@@ -106,6 +105,7 @@ from .process import MAX_BACKLOG as MAX_BACKLOG
 from .process import WRITER_SCRIPT as WRITER_SCRIPT
 from .process import _pack_step as _pack_step
 from .process import _unpack_step as _unpack_step
+from .process import _writer_main as _writer_main
 from .reader import RunLog, open_log, summarize_log
 from .values import ConvergedResult, ExistenceLog, FrameState, LandmarkSet
 from .writer import RunLogWriter

@@ -31,6 +31,7 @@ from bpda_slam.core.types import (
 )
 
 from ..scenario import ScenarioError, ScenarioWriter, schema_bytes
+from ..status import RUN_METADATA, SUMMARY_METADATA
 from .encode import (
     _dumps,
     _existence_json,
@@ -56,12 +57,10 @@ from .format import (
     LANDMARKS_TOPIC,
     LOOP_CLOSURES_TOPIC,
     POSES_TOPIC,
-    RUN_METADATA,
     RUNLOG_FORMAT_VERSION,
     SCENE_CONVERGED_TOPIC,
     SCENE_TOPIC,
     SIGMA_SCALE,
-    SUMMARY_METADATA,
     TF_TOPIC,
     TIMINGS_TOPIC,
     TRAJECTORY_CONVERGED_TOPIC,

@@ -8,39 +8,6 @@ from typing import Final
 
 from bpda_slam.core.types import LandmarkStatus
 
-from ..status import RUN_METADATA, SUMMARY_METADATA
-
-__all__ = [
-    "ASSOCIATIONS_TOPIC",
-    "BODY_FRAME",
-    "CONVERGED_TOPIC",
-    "DEFAULT_CHUNK_SIZE",
-    "DEFAULT_POSE_TOLERANCE",
-    "DEFAULT_SNAPSHOT_EVERY",
-    "EVENT_SCHEMAS",
-    "EXISTENCE_TOPIC",
-    "FOXGLOVE_SCHEMAS",
-    "JSON_SCHEMAS",
-    "LANDMARKS_TOPIC",
-    "LOOP_CLOSURES_TOPIC",
-    "MIN_ELLIPSOID_SIZE",
-    "PALETTE",
-    "POSES_TOPIC",
-    "RUNLOG_FORMAT_VERSION",
-    "RUN_METADATA",
-    "SCENE_CONVERGED_TOPIC",
-    "SCENE_TOPIC",
-    "SIGMA_SCALE",
-    "SUMMARY_METADATA",
-    "TF_TOPIC",
-    "TIMINGS_TOPIC",
-    "TRAJECTORY_CONVERGED_TOPIC",
-    "TRAJECTORY_TOPIC",
-    "WORLD_FRAME",
-    "RunLogError",
-    "pose_decimals",
-]
-
 RUNLOG_FORMAT_VERSION: Final = "1"
 
 ASSOCIATIONS_TOPIC: Final = "/bpda/associations"

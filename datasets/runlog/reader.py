@@ -19,7 +19,7 @@ from bpda_slam.core.types import AssociationRecord, Detection, GroundTruthLandma
 
 from ..mcap_io import MAGIC, ClosingContext, decompress_chunk
 from ..scenario import METADATA_NAME
-from ..status import FileStatus
+from ..status import RUN_METADATA, SUMMARY_METADATA, FileStatus
 from .decode import (
     _detections,
     _existence_of,
@@ -33,8 +33,6 @@ from .format import (
     _PROTOBUF,
     CONVERGED_TOPIC,
     DEFAULT_SNAPSHOT_EVERY,
-    RUN_METADATA,
-    SUMMARY_METADATA,
     TRAJECTORY_CONVERGED_TOPIC,
     TRAJECTORY_TOPIC,
     RunLogError,
