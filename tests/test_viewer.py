@@ -759,9 +759,9 @@ def test_the_viewer_shows_the_last_frame_once_the_whole_log_is_in(
 ) -> None:
     """A session opened while the log is read shows its first frames' last one, then the
     log's last frame; the status says what is going on."""
-    import bpda_slam.viewer.model as viewer_model
+    import bpda_slam.viewer.log_model as viewer_log_model
 
-    monkeypatch.setattr(viewer_model, "PREFIX_FRAMES", 20)
+    monkeypatch.setattr(viewer_log_model, "PREFIX_FRAMES", 20)
     handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=False)
     try:
         with ProtocolClient(handle.port) as c:
@@ -781,9 +781,9 @@ def test_a_user_who_scrubbed_while_the_log_is_read_stays_where_they_went(
     run: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     import bpda_slam.viewer.app as viewer_app
-    import bpda_slam.viewer.model as viewer_model
+    import bpda_slam.viewer.log_model as viewer_log_model
 
-    monkeypatch.setattr(viewer_model, "PREFIX_FRAMES", 20)
+    monkeypatch.setattr(viewer_log_model, "PREFIX_FRAMES", 20)
     monkeypatch.setattr(viewer_app, "READ_AFTER_FIRST_FRAME_S", 600.0)
     monkeypatch.setattr(viewer_app, "READ_DEFER_S", 600.0)
     handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=False)

@@ -7,9 +7,9 @@ configuration; :class:`RerunService` gives the :class:`Variant` for it:
 - otherwise a job goes to a worker process (``multiprocessing``, *spawn* context) that reads
   the inputs itself (``read_scenario`` of the log, or ``open_dataset`` of a spec such as
   ``sim:office``), runs ``bpda_slam.core`` (``Estimator`` + ``run_pipeline``) and streams the
-  steps back as compact :class:`~bpda_slam.viewer.model.StepDelta` batches (packed into flat
-  arrays by :func:`~bpda_slam.viewer.model.pack_deltas`) into a
-  :class:`~bpda_slam.viewer.model.LiveRun`, then the metrics (DESIGN.md §5);
+  steps back as compact :class:`~bpda_slam.viewer.deltas.StepDelta` batches (packed into flat
+  arrays by :func:`~bpda_slam.viewer.deltas.pack_deltas`) into a
+  :class:`~bpda_slam.viewer.live_model.LiveRun`, then the metrics (DESIGN.md §5);
 - viewers :meth:`~RerunService.acquire` the variant they show and
   :meth:`~RerunService.release` it when they switch: a job nobody is waiting for any more is
   cancelled (the worker checks between frames, and is killed if it does not stop).
@@ -38,16 +38,9 @@ from typing import Any
 from bpda_slam.core.config import Config, Strategy, apply_overrides, load_config
 from bpda_slam.core.types import BackendMode
 
-from .model import (
-    DeltaEncoder,
-    LiveRun,
-    RunInputs,
-    RunModel,
-    StepDelta,
-    ViewerError,
-    pack_deltas,
-    unpack_deltas,
-)
+from .deltas import DeltaEncoder, StepDelta, pack_deltas, unpack_deltas
+from .live_model import LiveRun
+from .views import RunInputs, RunModel, ViewerError
 
 BATCH_SECONDS = 0.1
 """A worker sends its steps at least this often (and at most this late)."""

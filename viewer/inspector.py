@@ -26,7 +26,7 @@ from bpda_slam.core.types import (
     LandmarkStatus,
 )
 
-from .model import Contribution, RunIndex
+from .run_index import Contribution, RunIndex
 from .scene import DECISION_COLORS, DECISION_LABELS, class_color, decision_kind
 
 POSTERIOR_COLOR = "#3498db"

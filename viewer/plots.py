@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .model import FrameSeries
+from .views import FrameSeries
 
 MAX_POINTS = 1500
 """Longer series are reduced to this many points (the maximum of each bin)."""

@@ -23,7 +23,8 @@ from bpda_slam.core.types import (
 )
 
 from .closures import ClosureCandidate, closure_segments
-from .model import Contribution, FrameView
+from .run_index import Contribution
+from .views import FrameView
 
 # ----------------------------------------------------------------------------- colours
 
