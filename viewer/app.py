@@ -65,17 +65,12 @@ from .model import (
     ViewerError,
 )
 from .plots import Plots
-from .scene import (
-    DETECTION_SIZE,
-    Click,
-    LayerFlags,
-    SceneLayers,
-    is_false_positive,
-    legend_html,
-    nearest_to_ray,
-)
+from .scene import DETECTION_SIZE, LayerFlags, SceneLayers
+from .scene_geometry import nearest_to_ray
+from .scene_nodes import Click
 from .server import announce as announce_url
 from .server import server_url, show_notice, start_server
+from .style import is_false_positive, legend_html
 from .timeline import SPEEDS, PlayClock, RenderWorker, next_event, slider_marks
 
 DEFAULT_HOST = "127.0.0.1"

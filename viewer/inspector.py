@@ -27,7 +27,7 @@ from bpda_slam.core.types import (
 )
 
 from .run_index import Contribution, RunIndex
-from .scene import DECISION_COLORS, DECISION_LABELS, class_color, decision_kind
+from .style import DECISION_COLORS, DECISION_LABELS, class_color, decision_kind
 
 POSTERIOR_COLOR = "#3498db"
 TEMPERED_COLOR = "#e67e22"
