@@ -782,9 +782,10 @@ def test_a_user_who_scrubbed_while_the_log_is_read_stays_where_they_went(
 ) -> None:
     import bpda_slam.viewer.app as viewer_app
     import bpda_slam.viewer.log_model as viewer_log_model
+    import bpda_slam.viewer.session as viewer_session
 
     monkeypatch.setattr(viewer_log_model, "PREFIX_FRAMES", 20)
-    monkeypatch.setattr(viewer_app, "READ_AFTER_FIRST_FRAME_S", 600.0)
+    monkeypatch.setattr(viewer_session, "READ_AFTER_FIRST_FRAME_S", 600.0)
     monkeypatch.setattr(viewer_app, "READ_DEFER_S", 600.0)
     handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=False)
     try:
