@@ -9,6 +9,7 @@ The registry (``bpda_slam.datasets.registry``) calls :func:`open_preset` and
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -22,7 +23,13 @@ from bpda_slam.datasets.registry import DatasetInfo
 
 from . import world as W
 from .errors import SimError
-from .sensor import ClassifierModel, DetectorModel, OdometryNoiseModel, confusion_matrix
+from .sensor import (
+    HANDHELD_ODOMETRY,
+    ClassifierModel,
+    DetectorModel,
+    OdometryNoiseModel,
+    confusion_matrix,
+)
 from .simulate import SimFrames, simulate
 
 DEFAULT_PRESET = "office"
@@ -110,6 +117,30 @@ class PhantomsParams(OfficeParams):
         return self
 
 
+class HandheldParams(OfficeParams):
+    """``sim:handheld``: the office plus rows of close same-class objects, seen by a sensor
+    carried by a walker (full SE(3) motion: roll, pitch, yaw sway, vertical motion)."""
+
+    frames: Frames = 1500
+    clusters: int = Field(8, ge=0, le=1000, description="rows of close same-class objects")
+    cluster_size: int = Field(4, ge=2, le=20, description="objects in a row")
+    cluster_spacing: float = Field(
+        0.5, ge=0.1, le=5, description="distance between neighbours in a row (m)"
+    )
+    height: float = Field(1.2, ge=0.3, le=1.9, description="mean sensor height (m)")
+    height_sway: float = Field(
+        0.2, ge=0, le=1, description="amplitude of the slow height changes (m)"
+    )
+    tilt: float = Field(12.0, ge=0, le=45, description="bound of the slow roll/pitch sway (deg)")
+    yaw_sway: float = Field(5.0, ge=0, le=45, description="bound of the heading sway (deg)")
+
+    @model_validator(mode="after")
+    def _height(self) -> HandheldParams:
+        if self.height - self.height_sway <= 0.08:
+            raise ValueError("height - height_sway must be above 0.08 m (the floor and the gait)")
+        return self
+
+
 class AliasedParams(SimParams):
     """``sim:aliased``: rows of identical objects."""
 
@@ -161,6 +192,25 @@ def _office(p: OfficeParams, rng: np.random.Generator) -> W.World:
         frames=p.frames,
         rate_hz=p.rate,
         speed=p.speed,
+    )
+
+
+def _handheld(p: HandheldParams, rng: np.random.Generator) -> W.World:
+    return W.handheld_world(
+        rng,
+        landmarks=p.landmarks,
+        rooms=p.rooms,
+        room_size=p.room_size,
+        frames=p.frames,
+        rate_hz=p.rate,
+        speed=p.speed,
+        clusters=p.clusters,
+        cluster_size=p.cluster_size,
+        cluster_spacing=p.cluster_spacing,
+        height=p.height,
+        height_sway=p.height_sway,
+        tilt_deg=p.tilt,
+        yaw_sway_deg=p.yaw_sway,
     )
 
 
@@ -239,6 +289,13 @@ PRESETS: dict[str, Preset] = {
             _office,
         ),
         Preset(
+            "handheld",
+            "the office plus rows of four same-class objects 0.5 m apart, seen by a handheld "
+            "sensor: roll and pitch up to ~12 deg, vertical motion, noise on all six axes",
+            HandheldParams,
+            _handheld,
+        ),
+        Preset(
             "loop", "a long ring corridor with large odometry drift and revisits", LoopParams, _loop
         ),
         Preset("large", "about 10,000 landmarks and 20,000 frames, for scale", LargeParams, _large),
@@ -285,8 +342,16 @@ def models_for(p: SimParams) -> tuple[DetectorModel, ClassifierModel, OdometryNo
     sensor = SensorModel(
         max_range=p.max_range, horizontal_fov_deg=p.fov, vertical_fov_deg=p.vertical_fov
     )
+    odometry = OdometryNoiseModel(scale=p.odom_noise)
+    carried: dict[str, Any] = {}
+    if isinstance(p, HandheldParams):
+        # the sensor is at the body origin, `height` above the floor: clutter lives between
+        # the floor and 2 m (the objects' heights), in body-frame heights
+        carried["z_band"] = (-p.height, 2.0 - p.height)
+        odometry = dataclasses.replace(HANDHELD_ODOMETRY, scale=p.odom_noise)
     detector = DetectorModel(
         sensor=sensor,
+        **carried,
         p_near=p.p_detect,
         p_far=p.p_detect_far,
         scale=p.detection_noise,
@@ -297,7 +362,7 @@ def models_for(p: SimParams) -> tuple[DetectorModel, ClassifierModel, OdometryNo
     confusion = confusion_matrix(
         W.CLASS_NAMES, W.SIMILAR_PAIRS, p.confusion, p.background_confusion
     )
-    return detector, ClassifierModel(confusion), OdometryNoiseModel(scale=p.odom_noise)
+    return detector, ClassifierModel(confusion), odometry
 
 
 def _spec(preset: Preset, p: SimParams) -> str:

@@ -35,8 +35,9 @@ class DetectorModel:
         R(p) = sigma_bearing^2 I + (sigma_range^2 - sigma_bearing^2) u u^T
 
     False positives: ``Poisson(fp_rate)`` per frame, uniform in the volume of the field of view
-    intersected with the height band ``z_band`` (world heights; the body frame is at z = 0),
-    reported with the covariance ``R`` of a detection at their position.
+    intersected with the height band ``z_band`` (body-frame heights; for the planar worlds,
+    whose body frame is at z = 0, the world heights of the objects), reported with the
+    covariance ``R`` of a detection at their position.
 
     Phantoms (``phantom_rate`` > 0, the ``sim:phantoms`` preset): per frame with at least one
     true detection, ``phantom_rate`` false positives (an integer part always, the fraction with
@@ -138,15 +139,16 @@ class DetectorModel:
         return fr, p_body[pick] + d[:, None] * u
 
     def clutter_volume(self) -> float:
-        """Volume (m³) of the field of view ∩ height band ``[0, h]``: where clutter lives.
+        """Volume (m³) of the field of view ∩ height band ``z_band``: where clutter lives.
 
-        With ``s = sin(vfov / 2)`` and ``r* = h / s``, the band cuts the sector above ``r*``:
-        ``V = hfov * (s r*³ / 3 + h (R² - r*²) / 2)`` for ``R > r*``, else ``hfov s R³ / 3``
-        (valid for the default band starting at the sensor height, z = 0).
+        Band ``[0, h]`` (starting at the sensor height): with ``s = sin(vfov / 2)`` and
+        ``r* = h / s``, the band cuts the sector above ``r*``:
+        ``V = hfov * (s r*³ / 3 + h (R² - r*²) / 2)`` for ``R > r*``, else ``hfov s R³ / 3``.
+        Any other band ``[lo, hi]``: :meth:`_band_volume`.
         """
         lo, hi = self.z_band
         if lo != 0.0:
-            raise ValueError("clutter_volume: closed form needs a band starting at z = 0")
+            return self._band_volume(lo, hi)
         hfov = np.radians(min(self.sensor.horizontal_fov_deg, 360.0))
         s = np.sin(np.radians(min(self.sensor.vertical_fov_deg, 180.0)) / 2.0)
         big_r = self.sensor.max_range
@@ -154,6 +156,29 @@ class DetectorModel:
         if big_r <= r_star:
             return float(hfov * s * big_r**3 / 3.0)
         return float(hfov * (s * r_star**3 / 3.0 + hi * (big_r**2 - r_star**2) / 2.0))
+
+    def _band_volume(self, lo: float, hi: float) -> float:
+        """Volume (m³) of the field of view ∩ the body-frame height band ``[lo, hi]``.
+
+        In cylindrical coordinates (horizontal distance ``rho``, height ``z``) the field of
+        view at height ``z`` spans ``|z| / tan(vfov / 2) <= rho <= sqrt(R² - z²)``, which is
+        not empty for ``|z| <= R s`` (``s = sin(vfov / 2)``); integrating ``rho`` over it
+        gives ``(R² - z² / s²) / 2`` per unit height, so with ``G(z) = R² z / 2 - z³ / (6 s²)``
+        and ``c(z) = clip(z, -R s, R s)``: ``V = hfov * (G(c(hi)) - G(c(lo)))`` (for
+        ``lo = 0`` this is the closed form of :meth:`clutter_volume`).
+        """
+        hfov = np.radians(min(self.sensor.horizontal_fov_deg, 360.0))
+        s = np.sin(np.radians(min(self.sensor.vertical_fov_deg, 180.0)) / 2.0)
+        big_r = self.sensor.max_range
+        if s <= 0 or hi <= lo:
+            return 0.0
+        z_max = big_r * s
+
+        def g(z: float) -> float:
+            z = min(max(z, -z_max), z_max)
+            return big_r**2 * z / 2.0 - z**3 / (6.0 * s**2)
+
+        return float(hfov * (g(hi) - g(lo)))
 
     def clutter_intensity(self) -> float:
         """False positives per m³ per frame (``fp_rate / clutter_volume``), for PDA-style models."""
@@ -246,12 +271,15 @@ class OdometryNoiseModel:
     For a ground-truth step of translation ``d = |t|`` (m) and rotation ``a = |log R|`` (rad),
     the standard deviations in GTSAM tangent order are (all times ``scale``)::
 
-        rx, ry: floor_tilt                    rz: k_rotation * a + floor_rotation
-        tx, ty: k_translation * d + floor_translation          tz: floor_vertical
+        rx, ry: k_tilt * a + floor_tilt       rz: k_rotation * a + floor_rotation
+        tx, ty: k_translation * d + floor_translation   tz: k_vertical * d + floor_vertical
 
     ``xi ~ N(0, diag(sigma^2))`` and ``T_meas = T_true @ Exp(xi)``; the reported covariance is
     ``diag(sigma^2)``. The floors make it positive definite and, at a fixed frame rate, are
-    what makes long runs drift (the proportional terms are small per 10 Hz step).
+    what makes long runs drift (the proportional terms are small per 10 Hz step). The
+    defaults are a ground robot's (``k_tilt = k_vertical = 0``: roll, pitch and height barely
+    move); :data:`HANDHELD_ODOMETRY` is a carried sensor's, with noise growing with the motion
+    on all six axes.
     """
 
     k_translation: float = 0.02
@@ -261,16 +289,18 @@ class OdometryNoiseModel:
     floor_vertical: float = 1e-3
     floor_tilt: float = 5e-5
     scale: float = 1.0
+    k_tilt: float = 0.0
+    k_vertical: float = 0.0
 
     def sigmas(self, distance: np.ndarray, rotation: np.ndarray) -> np.ndarray:
         """Standard deviations ``(F, 6)`` of steps of ``distance`` (F,) m, ``rotation`` (F,) rad."""
         d = np.asarray(distance, dtype=float)
         a = np.asarray(rotation, dtype=float)
         sig = np.empty((d.shape[0], 6))
-        sig[:, 0] = sig[:, 1] = self.floor_tilt
+        sig[:, 0] = sig[:, 1] = self.k_tilt * a + self.floor_tilt
         sig[:, 2] = self.k_rotation * a + self.floor_rotation
         sig[:, 3] = sig[:, 4] = self.k_translation * d + self.floor_translation
-        sig[:, 5] = self.floor_vertical
+        sig[:, 5] = self.k_vertical * d + self.floor_vertical
         return self.scale * sig
 
     def sample(
@@ -287,3 +317,15 @@ class OdometryNoiseModel:
         idx = np.arange(6)
         cov[:, idx, idx] = sig**2
         return T_meas, cov
+
+
+HANDHELD_ODOMETRY = OdometryNoiseModel(
+    k_tilt=float(np.radians(0.5)),
+    floor_tilt=1e-4,
+    k_vertical=0.02,
+)
+"""The odometry of a sensor carried by a walker (``sim:handheld``), visual-inertial-like:
+the ground robot's heading and horizontal terms; roll and pitch noise growing with the
+rotation at half the heading's rate (0.5 deg per rad: gravity keeps the tilt better observed
+than the heading) on a floor of 1e-4 rad per step; height noise growing with the distance
+like the horizontal translation's (2 %) on the 1e-3 m floor."""

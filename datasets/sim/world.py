@@ -1,9 +1,11 @@
-"""Simulated worlds: classed landmarks and a ground-truth planar trajectory (docs/simulation.md).
+"""Simulated worlds: classed landmarks and a ground-truth trajectory (docs/simulation.md).
 
 A :class:`World` holds the landmarks (world positions, class indices) and the trajectory
-``T_world_body`` (planar motion embedded in SE(3): z = 0, roll = pitch = 0; body x forward,
-y left, z up). The builders below lay out the presets' worlds; each takes an explicit
-``numpy.random.Generator`` so the layout is a pure function of the seed and the parameters.
+``T_world_body`` (body x forward, y left, z up): planar motion embedded in SE(3) (z = 0,
+roll = pitch = 0) for every world but the handheld one, whose route is lifted to full SE(3)
+motion (:func:`handheld_poses`: roll, pitch, yaw sway and vertical motion). The builders below
+lay out the presets' worlds; each takes an explicit ``numpy.random.Generator`` so the layout
+is a pure function of the seed and the parameters.
 
 Every trajectory follows a closed route of waypoints with a unicycle pure-pursuit controller,
 repeating the route until the requested number of frames is reached, so longer runs revisit
@@ -290,6 +292,33 @@ def office_world(
     ``landmarks / rooms`` objects of its type's classes; the route passes near each room's
     centre (jittered by up to 1 m).
     """
+    return _office_layout(
+        rng,
+        landmarks=landmarks,
+        rooms=rooms,
+        room_size=room_size,
+        frames=frames,
+        rate_hz=rate_hz,
+        speed=speed,
+        clearance=clearance,
+        min_sep=min_sep,
+    )[0]
+
+
+def _office_layout(
+    rng: np.random.Generator,
+    *,
+    landmarks: int,
+    rooms: int,
+    room_size: float,
+    frames: int,
+    rate_hz: float,
+    speed: float,
+    clearance: float,
+    min_sep: float,
+) -> tuple[World, np.ndarray, np.ndarray]:
+    """:func:`office_world`'s world, the first lap's xy path (L, 2) and the room centres
+    (rooms, 2), for builders that add to the office (:func:`handheld_world`)."""
     cols = rooms // 2
     s = room_size
     centres = np.array(
@@ -306,7 +335,7 @@ def office_world(
         cls_parts.append(sample_classes(rng, types[i % len(types)], n_i))
     xy, cls = np.concatenate(xy_parts), np.concatenate(cls_parts)
     pos = np.column_stack([xy, heights_for(rng, cls)])
-    return World(CLASS_NAMES, pos, cls, T, stamps, lap)
+    return World(CLASS_NAMES, pos, cls, T, stamps, lap), lap_xy, centres
 
 
 def aliased_world(
@@ -436,3 +465,209 @@ def large_world(
     xy = _fill(rng, np.zeros(2), np.full(2, side), landmarks, lap_xy, clearance, min_sep, "large")
     cls = _zone_classes(rng, xy, zone_size)
     return World(CLASS_NAMES, np.column_stack([xy, heights_for(rng, cls)]), cls, T, stamps, lap)
+
+
+# --------------------------------------------------------------------------- handheld (SE(3))
+
+
+def add_clusters(
+    rng: np.random.Generator,
+    positions: np.ndarray,
+    classes: np.ndarray,
+    centres: np.ndarray,
+    room_size: float,
+    path_xy: np.ndarray,
+    *,
+    clusters: int,
+    size: int,
+    spacing: float,
+    clearance: float,
+    min_sep: float,
+    tries: int = 500,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Append ``clusters`` rows of ``size`` same-class objects ``spacing`` m apart.
+
+    Cluster ``c`` lies in room ``c mod rooms`` (``centres`` (rooms, 2), rooms cycled through
+    ``ROOM_TYPES`` as in :func:`office_world`), has one class drawn from that room's type and
+    one height (the class's nominal height ± 0.1 m) for all its members (± 2 cm each, like the
+    ±2 cm in xy): neither class nor height tells its members apart, as with chairs along a
+    table or monitors along a desk. A row is a random direction through a uniform centre;
+    it is accepted when every member is inside the room, farther than ``clearance`` from the
+    first lap of the route and at least ``min_sep`` from every object placed before (members
+    of one row are closer to each other than ``min_sep`` by design).
+
+    Returns the positions (N + clusters * size, 3) and classes (N + clusters * size,).
+    """
+    types = list(ROOM_TYPES)
+    pos, cls = [positions], [classes]
+    placed_xy = positions[:, :2]
+    half_row = 0.5 * (size - 1) * spacing
+    offsets = (np.arange(size) - 0.5 * (size - 1)) * spacing
+    for c in range(clusters):
+        room = c % centres.shape[0]
+        k = int(sample_classes(rng, types[room % len(types)], 1)[0])
+        z = CLASS_HEIGHT[CLASS_NAMES[k]] + rng.uniform(-0.1, 0.1)
+        lo = centres[room] - room_size / 2 + 0.3
+        hi = centres[room] + room_size / 2 - 0.3
+        for _ in range(tries):
+            centre = rng.uniform(lo, hi)
+            phi = rng.uniform(0.0, math.pi)
+            xy = centre + offsets[:, None] * np.array([math.cos(phi), math.sin(phi)])
+            xy = xy + rng.normal(0.0, 0.02, xy.shape)
+            if np.any(xy < lo) or np.any(xy > hi):
+                continue
+            if not clear_of_path(xy, path_xy, clearance).all():
+                continue
+            if placed_xy.shape[0] and cKDTree(placed_xy).query(xy, k=1)[0].min() < min_sep:
+                continue
+            break
+        else:
+            raise SimError(
+                f"cluster {c}: no room for a row of {size} objects ({2 * half_row:.1f} m long) "
+                f"in room {room}; use fewer or smaller clusters or larger rooms"
+            )
+        members = np.column_stack([xy, z + rng.normal(0.0, 0.02, size)])
+        pos.append(members)
+        cls.append(np.full(size, k, dtype=np.int64))
+        placed_xy = np.vstack([placed_xy, xy])
+    return np.concatenate(pos), np.concatenate(cls)
+
+
+def _slow_wave(rng: np.random.Generator, t: np.ndarray, f_lo: float, f_hi: float) -> np.ndarray:
+    """A smooth random signal of ``t`` (F,) within [-1, 1]: three sinusoids of frequencies
+    uniform in [f_lo, f_hi] Hz, random phases and weights summing to 1."""
+    f = rng.uniform(f_lo, f_hi, 3)
+    phase = rng.uniform(0.0, 2.0 * math.pi, 3)
+    w = rng.uniform(0.5, 1.0, 3)
+    w /= w.sum()
+    return np.sin(2.0 * math.pi * f[None, :] * t[:, None] + phase[None, :]) @ w
+
+
+def _rotation_zyx(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """``R = Rz(yaw) Ry(pitch) Rx(roll)`` (F, 3, 3) for angles (F,) in radians."""
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    R = np.empty((yaw.shape[0], 3, 3))
+    R[:, 0, 0] = cy * cp
+    R[:, 0, 1] = cy * sp * sr - sy * cr
+    R[:, 0, 2] = cy * sp * cr + sy * sr
+    R[:, 1, 0] = sy * cp
+    R[:, 1, 1] = sy * sp * sr + cy * cr
+    R[:, 1, 2] = sy * sp * cr - cy * sr
+    R[:, 2, 0] = -sp
+    R[:, 2, 1] = cp * sr
+    R[:, 2, 2] = cp * cr
+    return R
+
+
+def handheld_poses(
+    rng: np.random.Generator,
+    T_planar_poses: np.ndarray,
+    stamps: np.ndarray,
+    *,
+    height: float,
+    height_sway: float,
+    tilt_deg: float,
+    yaw_sway_deg: float,
+    step_hz: float = 1.8,
+    step_tilt_deg: float = 1.5,
+    bob: float = 0.03,
+    lateral: float = 0.02,
+) -> np.ndarray:
+    """Lift a planar route (F, 4, 4) to the full SE(3) motion of a sensor carried by a walker.
+
+    With slow random waves ``w(t)`` in [-1, 1] (:func:`_slow_wave`, one per quantity) and the
+    gait's step frequency ``f_s``::
+
+        roll  = tilt w_r(t)  + step_tilt sin(pi f_s t + a)       (side to side, every 2 steps)
+        pitch = tilt w_p(t)  + step_tilt sin(2 pi f_s t + b)     (nodding, every step)
+        yaw   = heading(t) + yaw_sway w_y(t)
+        z     = height + height_sway w_z(t) + bob sin(2 pi f_s t + b)
+        xy    = route(t) + lateral sin(pi f_s t + a) * left(t)
+
+    (slow waves: 0.05-0.35 Hz for the angles, 0.02-0.1 Hz for the height), ``R = Rz Ry Rx``.
+    The parameters of the waves come from ``rng``, the values are functions of the stamps, so
+    the motion does not depend on the number of frames (a shorter run is a prefix).
+    """
+    xy = T_planar_poses[:, :2, 3]
+    heading = np.arctan2(T_planar_poses[:, 1, 0], T_planar_poses[:, 0, 0])
+    t = np.asarray(stamps, dtype=float)
+    tilt, step_tilt = math.radians(tilt_deg), math.radians(step_tilt_deg)
+    w_roll = _slow_wave(rng, t, 0.05, 0.35)
+    w_pitch = _slow_wave(rng, t, 0.05, 0.35)
+    w_yaw = _slow_wave(rng, t, 0.05, 0.35)
+    w_z = _slow_wave(rng, t, 0.02, 0.1)
+    a, b = rng.uniform(0.0, 2.0 * math.pi, 2)
+    side = np.sin(math.pi * step_hz * t + a)
+    nod = np.sin(2.0 * math.pi * step_hz * t + b)
+    roll = tilt * w_roll + step_tilt * side
+    pitch = tilt * w_pitch + step_tilt * nod
+    yaw = heading + math.radians(yaw_sway_deg) * w_yaw
+    left = np.column_stack([-np.sin(heading), np.cos(heading)])
+    T = np.zeros_like(T_planar_poses)
+    T[:, :3, :3] = _rotation_zyx(yaw, pitch, roll)
+    T[:, :2, 3] = xy + (lateral * side)[:, None] * left
+    T[:, 2, 3] = height + height_sway * w_z + bob * nod
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def handheld_world(
+    rng: np.random.Generator,
+    *,
+    landmarks: int,
+    rooms: int,
+    room_size: float,
+    frames: int,
+    rate_hz: float,
+    speed: float,
+    clusters: int,
+    cluster_size: int,
+    cluster_spacing: float,
+    height: float,
+    height_sway: float,
+    tilt_deg: float,
+    yaw_sway_deg: float,
+    clearance: float = 0.8,
+    min_sep: float = 0.6,
+) -> World:
+    """The office (:func:`office_world`'s rooms, objects and route for the same generator
+    state) plus ``clusters`` rows of close same-class objects (:func:`add_clusters`), seen by
+    a sensor carried along the route with roll, pitch and vertical motion
+    (:func:`handheld_poses`). Landmarks ``0..landmarks-1`` are the office's, the clusters'
+    follow row by row."""
+    base, lap_xy, centres = _office_layout(
+        rng,
+        landmarks=landmarks,
+        rooms=rooms,
+        room_size=room_size,
+        frames=frames,
+        rate_hz=rate_hz,
+        speed=speed,
+        clearance=clearance,
+        min_sep=min_sep,
+    )
+    pos, cls = add_clusters(
+        rng,
+        base.landmark_positions,
+        base.landmark_classes,
+        centres,
+        room_size,
+        lap_xy,
+        clusters=clusters,
+        size=cluster_size,
+        spacing=cluster_spacing,
+        clearance=clearance,
+        min_sep=min_sep,
+    )
+    T = handheld_poses(
+        rng,
+        base.T_world_body,
+        base.stamps,
+        height=height,
+        height_sway=height_sway,
+        tilt_deg=tilt_deg,
+        yaw_sway_deg=yaw_sway_deg,
+    )
+    return World(CLASS_NAMES, pos, cls, T, base.stamps, base.lap_frames)
