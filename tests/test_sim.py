@@ -30,13 +30,23 @@ from bpda_slam.datasets.sim.sensor import (
 from bpda_slam.datasets.sim.simulate import SimLog
 from bpda_slam.datasets.sim.world import CLASS_NAMES, SIMILAR_PAIRS
 
-PRESET_NAMES = ["office", "aliased", "noisy-classifier", "clutter", "phantoms", "loop", "large"]
+PRESET_NAMES = [
+    "office",
+    "aliased",
+    "noisy-classifier",
+    "clutter",
+    "phantoms",
+    "handheld",
+    "loop",
+    "large",
+]
 SMALL = {
     "office": "frames=300",
     "aliased": "frames=300",
     "noisy-classifier": "frames=300",
     "clutter": "frames=300",
     "phantoms": "frames=300",
+    "handheld": "frames=300",
     "loop": "frames=300&landmarks=150",
     "large": "frames=600&landmarks=1500",
 }

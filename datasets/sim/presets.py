@@ -122,6 +122,9 @@ class HandheldParams(OfficeParams):
     carried by a walker (full SE(3) motion: roll, pitch, yaw sway, vertical motion)."""
 
     frames: Frames = 1500
+    vertical_fov: float = Field(
+        45.0, gt=0, le=180, description="vertical field of view (deg; an RGB-D camera's)"
+    )
     clusters: int = Field(8, ge=0, le=1000, description="rows of close same-class objects")
     cluster_size: int = Field(4, ge=2, le=20, description="objects in a row")
     cluster_spacing: float = Field(
