@@ -503,6 +503,7 @@ def add_clusters(
     placed_xy = positions[:, :2]
     half_row = 0.5 * (size - 1) * spacing
     offsets = (np.arange(size) - 0.5 * (size - 1)) * spacing
+    path = cKDTree(path_xy)
     for c in range(clusters):
         room = c % centres.shape[0]
         k = int(sample_classes(rng, types[room % len(types)], 1)[0])
@@ -516,7 +517,7 @@ def add_clusters(
             xy = xy + rng.normal(0.0, 0.02, xy.shape)
             if np.any(xy < lo) or np.any(xy > hi):
                 continue
-            if not clear_of_path(xy, path_xy, clearance).all():
+            if path.query(xy, k=1)[0].min() <= clearance:
                 continue
             if placed_xy.shape[0] and cKDTree(placed_xy).query(xy, k=1)[0].min() < min_sep:
                 continue
