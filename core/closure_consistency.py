@@ -138,16 +138,29 @@ def point_jacobian(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- pairs
+@dataclass(frozen=True, eq=False)
+class ClosureQuery:
+    """What a closure search matches (module docstring): the recent landmarks (sources) and
+    the old ones (targets), each as ids (N,), world means (N, 3), covariances (N, 3, 3) and
+    class probabilities (N, K); the frame each target was last seen (``dst_since``, (D,)); the
+    odometry drift accumulated since (:class:`DriftTrack`) and the current pose
+    ``T_world_body`` (4, 4)."""
+
+    src_ids: np.ndarray
+    src_mean: np.ndarray
+    src_cov: np.ndarray
+    src_pi: np.ndarray
+    dst_ids: np.ndarray
+    dst_mean: np.ndarray
+    dst_cov: np.ndarray
+    dst_pi: np.ndarray
+    dst_since: np.ndarray
+    drift: DriftTrack
+    T_world_body: np.ndarray
+
+
 def plausible_pairs(
-    src_mean: np.ndarray,
-    src_cov: np.ndarray,
-    src_pi: np.ndarray,
-    dst_mean: np.ndarray,
-    dst_cov: np.ndarray,
-    dst_pi: np.ndarray,
-    dst_since: np.ndarray,
-    drift: DriftTrack,
-    T_world_body: np.ndarray,
+    query: ClosureQuery,
     *,
     d2_max: float,
     semantic_gate: float,
@@ -161,6 +174,9 @@ def plausible_pairs(
     the point Jacobian at ``s_i`` (:func:`point_jacobian`), and whose classes overlap
     (``pi_i . pi_a >= semantic_gate``, DESIGN.md §2.1). Each source keeps its
     ``max_candidates`` most plausible targets. Also returns the pairs' D2."""
+    src_mean, src_cov, src_pi = query.src_mean, query.src_cov, query.src_pi
+    dst_mean, dst_cov, dst_pi = query.dst_mean, query.dst_cov, query.dst_pi
+    dst_since, drift, T_world_body = query.dst_since, query.drift, query.T_world_body
     n_src, n_dst = len(src_mean), len(dst_mean)
     empty = np.zeros(0, dtype=np.int64)
     if not n_src or not n_dst:
@@ -438,17 +454,7 @@ def _one_to_one(
 
 
 def assess_closure(
-    src_ids: np.ndarray,
-    src_mean: np.ndarray,
-    src_cov: np.ndarray,
-    src_pi: np.ndarray,
-    dst_ids: np.ndarray,
-    dst_mean: np.ndarray,
-    dst_cov: np.ndarray,
-    dst_pi: np.ndarray,
-    dst_since: np.ndarray,
-    drift: DriftTrack,
-    T_world_body: np.ndarray,
+    query: ClosureQuery,
     *,
     d2_max: float,
     semantic_gate: float,
@@ -479,6 +485,9 @@ def assess_closure(
     drift since its birth (``J P_w J^T``, :func:`point_jacobian`: what the odometry can have
     moved it relative to the other recent landmarks, wide: both sources' drifts count), plus
     ``consistency_slack`` (m^2, isotropic; ``slack`` when not given)."""
+    src_ids, src_mean, src_cov, src_pi = query.src_ids, query.src_mean, query.src_cov, query.src_pi
+    dst_ids, dst_mean, dst_cov = query.dst_ids, query.dst_mean, query.dst_cov
+    dst_since, drift, T_world_body = query.dst_since, query.drift, query.T_world_body
     n_src = len(src_ids)
     if min(n_src, len(dst_ids)) < max(min_inliers, 2):
         return None
@@ -486,15 +495,7 @@ def assess_closure(
         raise ClosureConsistencyError("assess_closure: source arrays differ in length")
     origin = np.asarray(T_world_body, dtype=float)[:3, 3]
     PI, PJ, _ = plausible_pairs(
-        src_mean,
-        src_cov,
-        src_pi,
-        dst_mean,
-        dst_cov,
-        dst_pi,
-        dst_since,
-        drift,
-        T_world_body,
+        query,
         d2_max=float(chi2.ppf(pair_probability, 3)),
         semantic_gate=semantic_gate,
         slack=slack,

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bpda_slam.core.closure_consistency import (
+    ClosureQuery,
     DriftTrack,
     Outcome,
     assess_closure,
@@ -135,20 +136,20 @@ def _assess(src, dst, sigma_m: float, **kw):
     args.update(kw)
     T = np.eye(4)
     T[:3, 3] = src.mean(axis=0)
-    return assess_closure(
-        np.arange(100, 100 + len(src)),
-        src,
-        _cov(len(src), 0.03),
-        np.ones((len(src), 1)),
-        np.arange(len(dst)),
-        dst,
-        _cov(len(dst), 0.03),
-        np.ones((len(dst), 1)),
-        np.zeros(len(dst), dtype=np.int64),
-        track,
-        T,
-        **args,
+    query = ClosureQuery(
+        src_ids=np.arange(100, 100 + len(src)),
+        src_mean=src,
+        src_cov=_cov(len(src), 0.03),
+        src_pi=np.ones((len(src), 1)),
+        dst_ids=np.arange(len(dst)),
+        dst_mean=dst,
+        dst_cov=_cov(len(dst), 0.03),
+        dst_pi=np.ones((len(dst), 1)),
+        dst_since=np.zeros(len(dst), dtype=np.int64),
+        drift=track,
+        T_world_body=T,
     )
+    return assess_closure(query, **args)
 
 
 @pytest.mark.parametrize("seed", range(5))

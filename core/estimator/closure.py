@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..closure_consistency import ClosureAssessment, Outcome, assess_closure
+from ..closure_consistency import ClosureAssessment, ClosureQuery, Outcome, assess_closure
 from ..landmarks import CONFIRMED, DISCARDED, TENTATIVE
 from ..types import AssociationRecord, Decision
 
@@ -77,18 +77,21 @@ class _ClosureMixin:
         T_now = self._T_prev if self._T_prev is not None else np.eye(4)
         anchor = T_now[:3, 3]
         self._lc_searches += 1
+        query = ClosureQuery(
+            src_ids=src,
+            src_mean=m.mean[src],
+            src_cov=m.cov[src],
+            src_pi=pi[src],
+            dst_ids=dst,
+            dst_mean=m.mean[dst],
+            dst_cov=m.cov[dst],
+            dst_pi=pi[dst],
+            dst_since=m.last_seen[dst],
+            drift=self._drift_track,
+            T_world_body=T_now,
+        )
         res = assess_closure(
-            src,
-            m.mean[src],
-            m.cov[src],
-            pi[src],
-            dst,
-            m.mean[dst],
-            m.cov[dst],
-            pi[dst],
-            m.last_seen[dst],
-            self._drift_track,
-            T_now,
+            query,
             d2_max=self.d2_max,
             semantic_gate=self.config.frontend.semantic_gate,
             slack=lc.slack,
