@@ -34,7 +34,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from .relative_uncertainty import adjoint
+from .geometry import adjoint
 from .revisit import fit_yaw_translation, yaw_matrix
 
 _SEL4 = np.array([2, 3, 4, 5])  # yaw, tx, ty, tz in GTSAM's tangent order (rx..tz)

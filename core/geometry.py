@@ -41,6 +41,22 @@ def T_inv(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """Adjoint (6, 6) or (N, 6, 6) of poses ``T`` (4, 4) or (N, 4, 4) in GTSAM's tangent
+    order (rotation, translation): ``[[R, 0], [[t]x R, R]]``."""
+    T = np.asarray(T, dtype=float)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    tx = np.zeros((*T.shape[:-2], 3, 3))
+    tx[..., 0, 1], tx[..., 0, 2] = -t[..., 2], t[..., 1]
+    tx[..., 1, 0], tx[..., 1, 2] = t[..., 2], -t[..., 0]
+    tx[..., 2, 0], tx[..., 2, 1] = -t[..., 1], t[..., 0]
+    Ad = np.zeros((*T.shape[:-2], 6, 6))
+    Ad[..., :3, :3] = R
+    Ad[..., 3:, 3:] = R
+    Ad[..., 3:, :3] = tx @ R
+    return Ad
+
+
 def T_planar(x: float, y: float, theta: float) -> np.ndarray:
     """A planar pose embedded in SE(3) (z = 0, roll = pitch = 0; DESIGN.md §1)."""
     c, s = np.cos(theta), np.sin(theta)

@@ -28,21 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """Adjoint (6, 6) or (N, 6, 6) of poses ``T`` (4, 4) or (N, 4, 4) in GTSAM's tangent
-    order (rotation, translation): ``[[R, 0], [[t]x R, R]]``."""
-    T = np.asarray(T, dtype=float)
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    tx = np.zeros((*T.shape[:-2], 3, 3))
-    tx[..., 0, 1], tx[..., 0, 2] = -t[..., 2], t[..., 1]
-    tx[..., 1, 0], tx[..., 1, 2] = t[..., 2], -t[..., 0]
-    tx[..., 2, 0], tx[..., 2, 1] = -t[..., 1], t[..., 0]
-    Ad = np.zeros((*T.shape[:-2], 6, 6))
-    Ad[..., :3, :3] = R
-    Ad[..., 3:, 3:] = R
-    Ad[..., 3:, :3] = tx @ R
-    return Ad
+from .geometry import adjoint
 
 
 class OdometryCovarianceTrack:

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from ..relative_uncertainty import adjoint
+from ..geometry import adjoint
 from ..types import Frame
 from .model import NoiseCalibrationError, PairTerms
 
