@@ -7,7 +7,7 @@ strategy runs on exactly the same pipeline.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -152,6 +152,35 @@ def one_hot(n: int, k: int) -> np.ndarray:
     w = np.zeros(n)
     w[k] = 1.0
     return w
+
+
+def hard_hypotheses(
+    ctx: FrameContext,
+    det: DetectionInput,
+    g: GateResult,
+    pick: Callable[[np.ndarray, int], int],
+    reject: bool = False,
+) -> Hypotheses:
+    """The hypotheses of a hard decision (the baselines of DESIGN.md §4): the gated terms of
+    ``g`` under a uniform prior, all weight on hypothesis ``pick(log_lik, C)`` (``C``, the
+    number of candidates, is "new")."""
+    log_sem = np.log(np.maximum(g.semantic, 1e-300))
+    log_lik = np.append(g.log_geometric + log_sem, ctx.log_new_likelihood)
+    C = len(g.indices)
+    w = one_hot(C + 1, pick(log_lik, C))
+    prior = np.full(C + 1, -np.log(C + 1))
+    return Hypotheses(
+        det=det,
+        cand=g.indices,
+        d2=g.d2,
+        log_geo=g.log_geometric,
+        log_sem=log_sem,
+        log_prior=prior,
+        log_lik=log_lik,
+        posterior=w,
+        weights=w,
+        reject=reject,
+    )
 
 
 def score_each(

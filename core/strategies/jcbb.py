@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
-from .base import DetectionInput, FrameContext, Hypotheses, one_hot
+from .base import DetectionInput, FrameContext, Hypotheses, hard_hypotheses, one_hot
 
 
 @dataclass
@@ -39,22 +39,8 @@ class JCBBStrategy:
 
     def score(self, ctx: FrameContext, det: DetectionInput, exclude: set[int]) -> Hypotheses:
         g = ctx.gate(det, exclude)
-        log_sem = np.log(np.maximum(g.semantic, 1e-300))
-        log_lik = np.append(g.log_geometric + log_sem, ctx.log_new_likelihood)
-        C = len(g.indices)
-        w = one_hot(C + 1, C)
-        prior = np.full(C + 1, -np.log(C + 1))
-        return Hypotheses(
-            det=det,
-            cand=g.indices,
-            d2=g.d2,
-            log_geo=g.log_geometric,
-            log_sem=log_sem,
-            log_prior=prior,
-            log_lik=log_lik,
-            posterior=w,
-            weights=w,
-        )
+        # "new" until the search of associate() sets the weights
+        return hard_hypotheses(ctx, det, g, lambda log_lik, C: C)
 
     def associate(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
         hyps = [self.score(ctx, d, set()) for d in dets]

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import DetectionInput, FrameContext, Hypotheses, one_hot, score_each
+from .base import DetectionInput, FrameContext, Hypotheses, hard_hypotheses, score_each
 
 
 @dataclass
@@ -22,23 +22,12 @@ class NearestNeighbourStrategy:
 
     def score(self, ctx: FrameContext, det: DetectionInput, exclude: set[int]) -> Hypotheses:
         g = ctx.gate(det, exclude)
-        log_sem = np.log(np.maximum(g.semantic, 1e-300))
-        log_lik = np.append(g.log_geometric + log_sem, ctx.log_new_likelihood)
-        C = len(g.indices)
-        k = int(np.argmax(log_lik[:-1])) if C else C
-        w = one_hot(C + 1, k)
-        prior = np.full(C + 1, -np.log(C + 1))
-        return Hypotheses(
-            det=det,
-            cand=g.indices,
-            d2=g.d2,
-            log_geo=g.log_geometric,
-            log_sem=log_sem,
-            log_prior=prior,
-            log_lik=log_lik,
-            posterior=w,
-            weights=w,
-        )
+        return hard_hypotheses(ctx, det, g, _most_likely)
 
     def associate(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
         return score_each(self, ctx, dets)
+
+
+def _most_likely(log_lik: np.ndarray, C: int) -> int:
+    """The gated candidate of the highest likelihood, "new" (``C``) when there is none."""
+    return int(np.argmax(log_lik[:-1])) if C else C

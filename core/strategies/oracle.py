@@ -5,9 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
-
-from .base import DetectionInput, FrameContext, Hypotheses, one_hot, score_each
+from .base import DetectionInput, FrameContext, Hypotheses, hard_hypotheses, score_each
 
 
 class OracleError(ValueError):
@@ -35,24 +33,8 @@ class OracleStrategy:
         if j is not None and j in exclude:
             j = None
         g = ctx.gate(det, exclude, only=j)
-        cand = g.indices
-        log_sem = np.log(np.maximum(g.semantic, 1e-300))
-        log_lik = np.append(g.log_geometric + log_sem, ctx.log_new_likelihood)
-        C = len(cand)
-        w = one_hot(C + 1, 0)  # the ground-truth landmark when it exists, else "new"
-        prior = np.full(C + 1, -np.log(C + 1))
-        return Hypotheses(
-            det=det,
-            cand=cand,
-            d2=g.d2,
-            log_geo=g.log_geometric,
-            log_sem=log_sem,
-            log_prior=prior,
-            log_lik=log_lik,
-            posterior=w,
-            weights=w,
-            reject=det.gt_landmark is None,
-        )
+        # the ground-truth landmark when it exists (the only candidate), else "new"
+        return hard_hypotheses(ctx, det, g, lambda log_lik, C: 0, det.gt_landmark is None)
 
     def associate(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
         return score_each(self, ctx, dets)
