@@ -1,12 +1,7 @@
-"""The online estimator: ``Estimator.step(frame) -> StepResult`` (DESIGN.md §2, §3; STYLE.md).
-
-Per frame: predict the pose from odometry, prepare the detections in the world frame, let the
-strategy score every detection's hypotheses through the joint gate, resolve per-frame
-exclusivity, apply births and closed-form updates to the semantic Gaussians, add one
-max-mixture semantic factor per detection to iSAM2, run the confirmation rule, update the
-back-end, and let the front-end means of the landmarks near the robot follow the back-end.
-No I/O happens here.
-"""
+"""The :class:`Estimator` itself: its state, the per-frame step (predict, prepare, associate,
+confirm, merge, update the back-end) and the final result (DESIGN.md §2, §3; the package
+docstring says what a step does). Association, merging, confirmation, loop closure and noise
+calibration are its mixins, one module each."""
 
 from __future__ import annotations
 
