@@ -11,7 +11,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from ..factors import linearize_detections
-from .registry import BackendError, _adopts_final, _index, _is_indeterminate, _is_landmark, _short
+from .registry import _adopts_final, _index, _is_landmark, _unless_indeterminate
 
 
 class _IncrementalMixin:
@@ -164,10 +164,7 @@ class _IncrementalMixin:
             indices = list(result.getNewFactorsIndices())
             self._solve_delta()
         except RuntimeError as exc:
-            if not _is_indeterminate(exc):
-                raise BackendError(
-                    f"iSAM2 update failed at frame {self._last_frame()}: {_short(str(exc))}"
-                ) from exc
+            _unless_indeterminate(exc, f"iSAM2 update failed at frame {self._last_frame()}")
             self._recover(exc, new_values, handles)
         else:
             for h, index in zip(handles, indices, strict=True):

@@ -13,10 +13,10 @@ from .registry import (
     RecoveryEvent,
     _Entry,
     _index,
-    _is_indeterminate,
     _is_landmark,
     _key_name,
     _short,
+    _unless_indeterminate,
 )
 
 
@@ -61,10 +61,7 @@ class _RecoveryMixin:
         try:
             self._rebuild(values)
         except RuntimeError as exc:
-            if not _is_indeterminate(exc):
-                raise BackendError(
-                    f"iSAM2 rebuild failed after frame {self._last_frame()}: {_short(str(exc))}"
-                ) from exc
+            _unless_indeterminate(exc, f"iSAM2 rebuild failed after frame {self._last_frame()}")
             self._recover(exc, values, [])
         self.relinearized.append(n_semantic)
 
@@ -126,10 +123,7 @@ class _RecoveryMixin:
         try:
             self._rebuild(values)
         except RuntimeError as exc:
-            if not _is_indeterminate(exc):
-                raise BackendError(
-                    f"iSAM2 rebuild failed at frame {self._last_frame()}: {_short(str(exc))}"
-                ) from exc
+            _unless_indeterminate(exc, f"iSAM2 rebuild failed at frame {self._last_frame()}")
             return exc
         return None
 

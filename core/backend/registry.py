@@ -85,6 +85,13 @@ def _is_indeterminate(exc: BaseException) -> bool:
     return _INDETERMINATE.search(str(exc)) is not None
 
 
+def _unless_indeterminate(exc: RuntimeError, failed: str) -> None:
+    """Raise ``exc`` as a :class:`BackendError` (``failed`` says what failed where) unless
+    GTSAM found the system indeterminate, which the caller recovers from."""
+    if not _is_indeterminate(exc):
+        raise BackendError(f"{failed}: {_short(str(exc))}") from exc
+
+
 def _key_name(key: int) -> str:
     return gtsam.DefaultKeyFormatter(key)
 

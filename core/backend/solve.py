@@ -9,7 +9,7 @@ import gtsam
 import numpy as np
 
 from ..factors import detection_table, linearize_table, table_costs
-from .registry import BackendError, _adopts_final, _is_indeterminate, _is_landmark, _short
+from .registry import _adopts_final, _is_landmark, _unless_indeterminate
 
 # Levenberg-Marquardt damping of the final solve (Backend._batch_iterations)
 _LAMBDA_INITIAL = 1e-3
@@ -55,11 +55,9 @@ class _ConvergedSolveMixin:
             try:
                 return self._batch_iterations()
             except RuntimeError as exc:
-                if not _is_indeterminate(exc):
-                    raise BackendError(
-                        f"final iterations failed after frame {self._last_frame()}: "
-                        f"{_short(str(exc))}"
-                    ) from exc
+                _unless_indeterminate(
+                    exc, f"final iterations failed after frame {self._last_frame()}"
+                )
         prev = self._estimate_arrays()
         for it in range(1, self.final_max_iterations + 1):
             if self.linearize_in_python:
