@@ -6,12 +6,8 @@ CLI over library functions).
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import json
-import threading
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,10 +24,8 @@ from bpda_slam.core.config import (
     read_config_file,
     user_keys,
 )
-from bpda_slam.core.estimator import Estimator
 from bpda_slam.core.geometry import T_from_quat, quat_from_T
-from bpda_slam.core.metrics import evaluate_run
-from bpda_slam.core.pipeline import run_pipeline
+from bpda_slam.core.pipeline import RunOutcome, run_estimator, run_metrics
 from bpda_slam.core.types import Dataset, RunSummary, Sink
 from bpda_slam.datasets.base import dataset_settings
 from bpda_slam.datasets.registry import open_dataset
@@ -39,14 +33,6 @@ from bpda_slam.datasets.registry import open_dataset
 
 class RunError(ValueError):
     """A run could not be set up (bad strategy name, unreadable export, ...)."""
-
-
-@dataclass
-class RunOutcome:
-    dataset: Dataset
-    config: Config
-    summary: RunSummary
-    metrics: dict[str, Any]
 
 
 def build_config(
@@ -117,47 +103,9 @@ def describe_dataset_settings(dataset: Dataset, config: Config, enabled: bool = 
     )
 
 
-RUN_GC_THRESHOLD0 = 5_000
-"""The cyclic garbage collector's first-generation threshold while a run is in progress
-(Python's default is 700; :func:`_long_lived_heap`)."""
-
-_gc_lock = threading.Lock()
-_gc_runs = 0  # runs in progress in this process (the service runs several in threads)
-_gc_saved: tuple[int, int, int] | None = None
-
-
-@contextlib.contextmanager
-def _long_lived_heap() -> Iterator[None]:
-    """Collect cyclic garbage less often while a run is in progress.
-
-    An estimator's state is long-lived: per detection a back-end registry entry, its factor
-    and its record, kept until the end. With Python's default thresholds (700, 10, 10) the
-    collector's full passes rescan all of it every ~70,000 allocations, once the heap has grown
-    by a quarter, although a run creates almost no cycles: on ``sim:office`` the full passes
-    took ~0.2 s of a ~3.3 s run and found 15 objects to free. A first-generation threshold
-    of :data:`RUN_GC_THRESHOLD0` makes every pass about seven times rarer (the full ones
-    mostly disappear from a run of this size); cycles are still collected, later. The
-    previous thresholds are restored when the last concurrent run ends.
-    """
-    global _gc_runs, _gc_saved
-    with _gc_lock:
-        if _gc_runs == 0:
-            _gc_saved = gc.get_threshold()
-            gc.set_threshold(max(RUN_GC_THRESHOLD0, _gc_saved[0]), *_gc_saved[1:])
-        _gc_runs += 1
-    try:
-        yield
-    finally:
-        with _gc_lock:
-            _gc_runs -= 1
-            if _gc_runs == 0 and _gc_saved is not None:
-                gc.set_threshold(*_gc_saved)
-                _gc_saved = None
-
-
 def compute_metrics(dataset: Dataset, summary: RunSummary, config: Config) -> dict[str, Any]:
     """DESIGN.md §5 metrics of a finished run against the data set's ground truth."""
-    return evaluate_run(dataset, summary, config.metrics.match_radius)
+    return run_metrics(dataset, summary, config)
 
 
 def run(
@@ -174,23 +122,17 @@ def run(
     included once the run has finished.
     """
     ds = open_dataset(dataset) if isinstance(dataset, str) else dataset
-    estimator = Estimator(config, ds.class_names, ds.sensor)
-    writer = None
-    if log is not None:
-        from bpda_slam.datasets.runlog import RunLogWriter
+    if log is None:
+        return run_estimator(ds, config, sinks, should_stop=should_stop)
+    from bpda_slam.datasets.runlog import RunLogWriter
 
-        writer = RunLogWriter(log)
-        sinks = [*sinks, writer]
+    writer = RunLogWriter(log)
     try:
-        with _long_lived_heap():
-            summary = run_pipeline(ds, estimator, sinks, should_stop=should_stop)
-        metrics = compute_metrics(ds, summary, config)
-        if writer is not None:
-            writer.write_metrics(metrics)
+        outcome = run_estimator(ds, config, [*sinks, writer], should_stop=should_stop)
+        writer.write_metrics(outcome.metrics)
     finally:
-        if writer is not None:
-            writer.close()
-    return RunOutcome(ds, config, summary, metrics)
+        writer.close()
+    return outcome
 
 
 # ---------------------------------------------------------------------- export (DESIGN.md §6)

@@ -346,11 +346,12 @@ def test_relative_pose_uncertainty_widens_only_old_landmarks(small) -> None:
 
 
 def test_run_collects_garbage_less_often_and_restores_the_thresholds(small) -> None:
-    """``run`` raises the collector's first threshold while it runs (app.run._long_lived_heap)
-    and restores the caller's thresholds afterwards, also after overlapping runs."""
+    """``run`` raises the collector's first threshold while it runs (core.pipeline's
+    long_lived_heap) and restores the caller's thresholds afterwards, also after overlapping
+    runs."""
     import gc
 
-    from bpda_slam.app import run as run_module
+    from bpda_slam.core import pipeline as run_module
 
     before = gc.get_threshold()
     seen: list[tuple[int, int, int]] = []
@@ -366,7 +367,7 @@ def test_run_collects_garbage_less_often_and_restores_the_thresholds(small) -> N
             pass
 
     try:
-        with run_module._long_lived_heap():  # an overlapping run
+        with run_module.long_lived_heap():  # an overlapping run
             run(small, build_config(), [Probe()])
             assert gc.get_threshold()[0] == max(run_module.RUN_GC_THRESHOLD0, before[0])
         assert seen[0][0] == max(run_module.RUN_GC_THRESHOLD0, before[0])

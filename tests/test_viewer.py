@@ -36,7 +36,6 @@ from bpda_slam.datasets.registry import open_dataset
 from bpda_slam.datasets.runlog import RunLogWriter
 from bpda_slam.viewer.app import ViewerHandle, serve_demo, serve_log
 from bpda_slam.viewer.estimator_runs import Toggles, config_key
-from bpda_slam.viewer.evaluation import compute_run_metrics
 from bpda_slam.viewer.inspector import (
     association_html,
     existence_html,
@@ -535,16 +534,15 @@ def test_toggles_and_config_keys(log_model: LogRun) -> None:
     assert "tempering off" in Toggles.from_config(off).describe(base)
 
 
-def test_metrics_match_the_app_composition(run: dict[str, Any], log_model: LogRun) -> None:
-    """viewer.evaluation reproduces app.run.compute_metrics (the viewer may not import app)."""
-    from bpda_slam.app.run import compute_metrics
+def test_metrics_of_a_log_without_them_match_the_run_composition(
+    run: dict[str, Any], log_model: LogRun
+) -> None:
+    """A log written without metrics gets them from its converged result
+    (viewer.evaluation.metrics_from_log), equal to those of the run composition."""
+    from bpda_slam.core.pipeline import run_metrics
 
     ds, summary = run["dataset"], run["summary"]
-    ours = compute_run_metrics(ds, summary, Config())
-    theirs = compute_metrics(ds, summary, Config())
-    for k, v in theirs.items():
-        assert ours[k] == v or (isinstance(v, float) and np.isclose(ours[k], v)), k
-    # a log written without metrics gets them from its converged result
+    theirs = run_metrics(ds, summary, Config())
     m = log_model.metrics
     assert m is not None
     for k in ("ate_rmse", "landmark_f1", "duplicate_landmarks", "association_accuracy"):

@@ -6,9 +6,9 @@ configuration; :class:`RerunService` gives the :class:`Variant` for it:
 - a finished variant is cached per configuration (the run the viewer opened is one of them);
 - otherwise a job goes to a worker process (``multiprocessing``, *spawn* context) that reads
   the inputs itself (``read_scenario`` of the log, or ``open_dataset`` of a spec such as
-  ``sim:office``), runs ``bpda_slam.core`` (``Estimator`` + ``run_pipeline``) and streams the
-  steps back as compact :class:`~bpda_slam.viewer.deltas.StepDelta` batches (packed into flat
-  arrays by :func:`~bpda_slam.viewer.deltas.pack_deltas`) into a
+  ``sim:office``), runs ``bpda_slam.core.pipeline.run_estimator`` (the one run composition)
+  and streams the steps back as compact :class:`~bpda_slam.viewer.deltas.StepDelta` batches
+  (packed into flat arrays by :func:`~bpda_slam.viewer.deltas.pack_deltas`) into a
   :class:`~bpda_slam.viewer.live_model.LiveRun`, then the metrics (DESIGN.md §5);
 - viewers :meth:`~RerunService.acquire` the variant they show and
   :meth:`~RerunService.release` it when they switch: a job nobody is waiting for any more is
@@ -204,10 +204,7 @@ def worker_main(jobs: Any, results: Any, cancel: Any, worker_id: int) -> None:
     ``None``; ``cancel.value == job_id`` stops a job between frames."""
     with contextlib.suppress(OSError, AttributeError):  # AttributeError: no os.nice here
         os.nice(WORKER_NICENESS)
-    from bpda_slam.core.estimator import Estimator
-    from bpda_slam.core.pipeline import PipelineCancelled, run_pipeline
-
-    from .evaluation import compute_run_metrics
+    from bpda_slam.core.pipeline import PipelineCancelled, run_estimator
 
     cache: dict[str, Any] = {}
     parent = os.getppid()
@@ -236,14 +233,14 @@ def worker_main(jobs: Any, results: Any, cancel: Any, worker_id: int) -> None:
                 continue
             cfg = load_config(config)
             sink = _StreamSink(results, job_id)
-            summary = run_pipeline(
+            outcome = run_estimator(
                 ds,
-                Estimator(cfg, ds.class_names, ds.sensor),
+                cfg,
                 [sink],
                 should_stop=lambda jid=job_id: cancel.value == jid or orphaned(),
             )
             sink.flush()
-            metrics = compute_run_metrics(ds, summary, cfg)
+            metrics = outcome.metrics
             results.put(("done", job_id, json.loads(json.dumps(metrics, default=_jsonable))))
         except PipelineCancelled:
             if orphaned():

@@ -1,9 +1,8 @@
 """Metrics of runs shown in the viewer (DESIGN.md §5), through ``bpda_slam.core.metrics``.
 
-:func:`compute_run_metrics` is the composition of ``bpda_slam.app.run.compute_metrics`` (plus
-the extra keys ``app.run.run`` adds), reproduced here because the viewer may not import
-``app`` (DESIGN.md §7). :func:`metrics_from_log` evaluates a run log that was written without
-metrics, from its converged result and association records.
+:func:`metrics_from_log` evaluates a run log that was written without metrics, from its
+converged result and association records; the metrics of a run the viewer makes come with its
+:class:`~bpda_slam.core.pipeline.RunOutcome` (``run_estimator``, the one run composition).
 """
 
 from __future__ import annotations
@@ -14,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from bpda_slam.core.config import Config, load_config
-from bpda_slam.core.types import Dataset, Decision, RunSummary
+from bpda_slam.core.types import Decision
 
 TABLE_ROWS: tuple[tuple[str, str, int], ...] = (
     ("ate_rmse", "ATE RMSE (m)", -1),
@@ -38,13 +37,6 @@ better (0: neither)."""
 
 DecisionRow = tuple[int, int, int | None, Decision, int | None, bool]
 """(frame, detection index, landmark, decision, ground-truth landmark, has ground truth)."""
-
-
-def compute_run_metrics(dataset: Dataset, summary: RunSummary, config: Config) -> dict[str, Any]:
-    """DESIGN.md §5 metrics of a finished run (``bpda_slam.core.metrics.evaluate_run``)."""
-    from bpda_slam.core.metrics import evaluate_run  # scipy: imported when a run finishes
-
-    return evaluate_run(dataset, summary, config.metrics.match_radius)
 
 
 def metrics_from_log(

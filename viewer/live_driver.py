@@ -19,19 +19,11 @@ if TYPE_CHECKING:
 
 def run_live(ds: Any, cfg: Config, model: LiveRun, app: ViewerApp) -> None:
     """The demo's run: the pipeline with the live model as its sink, then the metrics."""
-    from bpda_slam.core.estimator import Estimator
-    from bpda_slam.core.pipeline import PipelineCancelled, run_pipeline
-
-    from .evaluation import compute_run_metrics
+    from bpda_slam.core.pipeline import PipelineCancelled, run_estimator
 
     try:
-        summary = run_pipeline(
-            ds,
-            Estimator(cfg, ds.class_names, ds.sensor),
-            [model],
-            should_stop=app._stopped.is_set,
-        )
-        model.set_metrics(compute_run_metrics(ds, summary, cfg))
+        outcome = run_estimator(ds, cfg, [model], should_stop=app._stopped.is_set)
+        model.set_metrics(outcome.metrics)
         app.base_variant.status = "finished"
         app.base_variant.done_at = time.perf_counter()
     except PipelineCancelled:
