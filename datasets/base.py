@@ -1,4 +1,9 @@
-"""A data set held in memory: the common shape every reader and simulator returns."""
+"""A data set held in memory: the common shape every reader and simulator returns, the entry
+that lists one (:class:`DatasetInfo`) and the error every reader raises (:class:`DatasetError`).
+
+They live here, below :mod:`.registry`, so that a reader imports them without importing the
+registry that imports the readers.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bpda_slam.core.types import Frame, GroundTruthLandmark, SensorModel
+
+
+class DatasetError(ValueError):
+    """An unknown data set name or a bad parameter in a data set spec."""
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    name: str
+    description: str
+    has_ground_truth: bool
 
 
 @dataclass

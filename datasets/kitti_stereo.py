@@ -50,8 +50,7 @@ import numpy as np
 
 from bpda_slam.core.geometry import T_inv
 from bpda_slam.core.types import Detection, Frame, GroundTruthLandmark, Odometry, SensorModel
-from bpda_slam.datasets.base import InMemoryDataset
-from bpda_slam.datasets.registry import DatasetError, DatasetInfo
+from bpda_slam.datasets.base import DatasetError, DatasetInfo, InMemoryDataset
 
 from .victoria_park import (
     LazyFrames,

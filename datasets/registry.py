@@ -1,26 +1,26 @@
 """Data set names to frame sources: ``sim:<preset>?k=v``, scenario ``.mcap`` paths, and the
-registered real data sets. ``bpda-slam datasets`` lists every entry with one line each."""
+registered real data sets. ``bpda-slam datasets`` lists every entry with one line each.
+
+The registry imports the readers (lazily, when a name is first opened); the readers never
+import the registry: :class:`DatasetError` and :class:`DatasetInfo` are defined in
+:mod:`.base` and re-exported here for callers of the registry."""
 
 from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
 from urllib.parse import parse_qsl, urlsplit
 
-from .base import InMemoryDataset
+from .base import DatasetError, DatasetInfo, InMemoryDataset
 
-
-class DatasetError(ValueError):
-    """An unknown data set name or a bad parameter in a data set spec."""
-
-
-@dataclass(frozen=True)
-class DatasetInfo:
-    name: str
-    description: str
-    has_ground_truth: bool
-
+__all__ = [
+    "DatasetError",
+    "DatasetInfo",
+    "list_datasets",
+    "open_dataset",
+    "parse_spec",
+    "register_family",
+]
 
 _FAMILIES: dict[
     str, tuple[Callable[[str, dict[str, str]], InMemoryDataset], Callable[[], list[DatasetInfo]]]

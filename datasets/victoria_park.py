@@ -77,8 +77,7 @@ from bpda_slam.core.types import (
     Odometry,
     SensorModel,
 )
-from bpda_slam.datasets.base import InMemoryDataset
-from bpda_slam.datasets.registry import DatasetError, DatasetInfo
+from bpda_slam.datasets.base import DatasetError, DatasetInfo, InMemoryDataset
 
 NAME = "victoria-park"
 DATA_FILE = "victoria_park.txt"

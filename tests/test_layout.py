@@ -178,31 +178,69 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
-@pytest.mark.parametrize(
-    "package",
-    [
-        "bpda_slam.app.bench",
-        "bpda_slam.app.service",
-        "bpda_slam.datasets.scenario",
-        "bpda_slam.datasets.ros2",
-    ],
-)
-def test_package_modules_import_each_other_without_a_circle(package: str) -> None:
-    """Within app/bench, app/service, datasets/scenario and datasets/ros2 every import, lazy
-    ones included, points one way: a module never imports one that imports it back."""
-    folder = ROOT.joinpath(*package.split(".")[1:])
-    names = {module_name(ROOT, p): p for p in folder.rglob("*.py")}
+def import_graph(root: Path, package: str) -> dict[str, set[str]]:
+    """Which modules of ``package`` (under ``root``, subpackages included) each module of it
+    imports, lazy imports included; a package's ``__init__`` is the package's node."""
+    folder = root.joinpath(*package.split(".")[1:])
+    names = {module_name(root, p): p for p in folder.rglob("*.py")}
     graph: dict[str, set[str]] = {}
     for name, path in names.items():
         targets = set()
-        for _, mod in imported_modules(ROOT, path):
+        for _, mod in imported_modules(root, path):
             # ``from .x import y`` names the module x; ``from . import x`` a submodule too
             while mod and mod not in names:
                 mod = mod.rpartition(".")[0]
             if mod and mod != name:
                 targets.add(mod)
         graph[name] = targets
-    assert _cycle(graph) is None, f"import circle in {package}: {' -> '.join(_cycle(graph) or [])}"
+    return graph
+
+
+@pytest.mark.parametrize(
+    "package",
+    [
+        "bpda_slam.app.bench",
+        "bpda_slam.app.service",
+        "bpda_slam.datasets",
+        "bpda_slam.datasets.scenario",
+        "bpda_slam.datasets.ros2",
+    ],
+)
+def test_package_modules_import_each_other_without_a_circle(package: str) -> None:
+    """Within app/bench, app/service and datasets/ as a whole (its top-level modules and every
+    subpackage) every import, lazy ones included, points one way: a module never imports one
+    that imports it back."""
+    cycle = _cycle(import_graph(ROOT, package))
+    assert cycle is None, f"import circle in {package}: {' -> '.join(cycle)}"
+
+
+def test_the_circle_check_sees_a_lazy_back_import(tmp_path: Path) -> None:
+    """A registry that imports a reader inside a function while the reader imports the
+    registry's error class at the top is a circle; with the error class in a module below
+    both there is none."""
+    files = {
+        "datasets/__init__.py": "",
+        "datasets/base.py": "class DatasetError(ValueError): ...\n",
+        "datasets/registry.py": (
+            "from .base import DatasetError\ndef open_dataset():\n    from . import reader\n"
+        ),
+        "datasets/reader/__init__.py": "from .parse import parse\n",
+        "datasets/reader/parse.py": "from bpda_slam.datasets.registry import DatasetError\n",
+    }
+    for rel, text in files.items():
+        p = tmp_path / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text, encoding="utf-8")
+    assert _cycle(import_graph(tmp_path, "bpda_slam.datasets")) == [
+        "bpda_slam.datasets.reader",
+        "bpda_slam.datasets.reader.parse",
+        "bpda_slam.datasets.registry",
+        "bpda_slam.datasets.reader",
+    ]
+    (tmp_path / "datasets/reader/parse.py").write_text(
+        "from bpda_slam.datasets.base import DatasetError\n", encoding="utf-8"
+    )
+    assert _cycle(import_graph(tmp_path, "bpda_slam.datasets")) is None
 
 
 def test_cycle_finder_on_a_small_graph() -> None:

@@ -24,8 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from bpda_slam.core.types import GroundTruthLandmark, SensorModel
-from bpda_slam.datasets.base import InMemoryDataset
-from bpda_slam.datasets.registry import DatasetInfo
+from bpda_slam.datasets.base import DatasetInfo, InMemoryDataset
 from bpda_slam.datasets.sim.simulate import SimFrames
 
 from .errors import RgbdError

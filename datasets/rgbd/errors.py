@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from bpda_slam.datasets.registry import DatasetError
+from bpda_slam.datasets.base import DatasetError
 
 
 class RgbdError(DatasetError):

@@ -17,8 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bpda_slam.core.types import GroundTruthLandmark, SensorModel
-from bpda_slam.datasets.base import InMemoryDataset
-from bpda_slam.datasets.registry import DatasetInfo
+from bpda_slam.datasets.base import DatasetInfo, InMemoryDataset
 
 from . import world as W
 from .errors import SimError
