@@ -52,7 +52,7 @@ from bpda_slam.core.geometry import T_inv
 from bpda_slam.core.types import Detection, Frame, GroundTruthLandmark, Odometry, SensorModel
 from bpda_slam.datasets.base import DatasetError, DatasetInfo, InMemoryDataset
 
-from .victoria_park import (
+from .loading import (
     LazyFrames,
     choice,
     freeze_arrays,
@@ -71,7 +71,8 @@ CALIBRATION_FILE = "VO_calibration00.txt"
 CLASS_NAMES = ("point",)
 DEFAULT_MAX_DEPTH = 40.0
 """m. Stereo depth error grows with Z² (``sigma_Z = Z² sigma_d / (fx b)``: about 6 m at 40 m
-with 1 px noise); about 22% of the file's measurements are farther and are dropped by default."""
+with 1 px noise); farther measurements are dropped by default and counted in
+``extra["dropped_depth"]``."""
 ORTHONORMAL_TOLERANCE = 1e-3
 
 R_BODY_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])

@@ -15,7 +15,7 @@ odometry covariance, ``B`` on every detection covariance) it
 
 Victoria Park has no ground-truth poses: its built-in loader carries the batch reference
 solution as the frames' ground-truth poses and the reference trees as ground-truth landmarks
-(datasets/victoria_park.py), and the metrics compare against those. The conversion writes them
+(datasets/victoria_park/), and the metrics compare against those. The conversion writes them
 as the file's ``/ground_truth/poses`` and ``/ground_truth/landmarks``, so the converted file is
 scored against the same reference. Its source is ``victoria-park?odometry=file``: the
 recording's own odometry and detection covariances, no calibration, no settings.

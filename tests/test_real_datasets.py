@@ -1,4 +1,4 @@
-"""Tests of the real data sets from the gtsam wheel: ``victoria-park`` (datasets/victoria_park.py)
+"""Tests of the real data sets from the gtsam wheel: ``victoria-park`` (datasets/victoria_park/)
 and ``kitti00-stereo`` (datasets/kitti_stereo.py).
 
 Counts are checked against the files as shipped (NOTES.md "Real data that ships inside the

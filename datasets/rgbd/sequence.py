@@ -33,9 +33,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bpda_slam.core.geometry import T_inv, T_planar
+from bpda_slam.datasets.loading import cache_dir
 from bpda_slam.datasets.sim.sensor import ClassifierModel, confusion_matrix
 from bpda_slam.datasets.sim.simulate import INITIAL_POSE_SIGMA, SimLog
-from bpda_slam.datasets.victoria_park import cache_dir
 
 from .errors import RgbdError
 from .odometry import OdometryModel, RgbdOdometry
