@@ -132,12 +132,11 @@ def _long_lived_heap() -> Iterator[None]:
 
     An estimator's state is long-lived: per detection a back-end registry entry, its factor
     and its record, kept until the end. With Python's default thresholds (700, 10, 10) the
-    collector's full passes rescan all of it every ~70,000 allocations, once the heap has grown
-    by a quarter, although a run creates almost no cycles: on ``sim:office`` the full passes
-    took ~0.2 s of a ~3.3 s run and found 15 objects to free. A first-generation threshold
-    of :data:`RUN_GC_THRESHOLD0` makes every pass about seven times rarer (the full ones
-    mostly disappear from a run of this size); cycles are still collected, later. The
-    previous thresholds are restored when the last concurrent run ends.
+    collector's full passes rescan all of it every 70,000 allocations (700 x 10 x 10), once
+    the heap has grown by a quarter, although a run creates almost no cycles, so those passes
+    are nearly all wasted work. A first-generation threshold of :data:`RUN_GC_THRESHOLD0`
+    makes every pass rarer by the ratio of the thresholds; cycles are still collected, later.
+    The previous thresholds are restored when the last concurrent run ends.
     """
     global _gc_runs, _gc_saved
     with _gc_lock:

@@ -143,7 +143,7 @@ def test_overrides_equal_to_defaults_are_dropped_and_unknown_keys_rejected() -> 
     # full, no tempering, no CRP, the count rule, the two non-default backend modes
     assert len(labels) == 6
     variants = dict(ablation_variants())
-    assert variants["count rule (DESIGN §2.7 old)"] == (("landmarks.rule", "count"),)
+    assert variants["soft-count rule (DESIGN §2.7)"] == (("landmarks.rule", "count"),)
 
 
 def test_quick_suite_plan() -> None:

@@ -373,8 +373,8 @@ def _scaling_md(
         if g:
             hi = m["landmarks"].index(g["to"])
             md.append(
-                f"Acceptance (issue #7: from {g['from']:,} to {g['to']:,} landmarks p95 grows "
-                f"< 3x and stays < 1 ms at {g['to']:,}):"
+                f"Association cost against map size (from {g['from']:,} to {g['to']:,} "
+                f"landmarks the p95 grows < 3x and stays < 1 ms at {g['to']:,}):"
             )
             md.append("")
             for state in ("steady", "pending"):

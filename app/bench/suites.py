@@ -39,8 +39,9 @@ ABLATION_PRESETS = ("sim:aliased", "sim:noisy-classifier", "sim:clutter", "sim:l
 TEMPERING_OFF = {"tempering.enabled": False}
 CRP_OFF = {"frontend.use_crp": False}
 COUNT_RULE = {"landmarks.rule": "count"}
-"""The confirmation rule before the existence probability (DESIGN.md §2.7 old: the soft count
-reaching ``landmarks.min_observations`` within ``tentative_timeout`` visible frames)."""
+"""The soft-count confirmation rule (DESIGN.md §2.7: the soft count reaching
+``landmarks.min_observations`` within ``tentative_timeout`` visible frames), the alternative to
+the default existence probability (docs/design-existence.md) in the ablation."""
 
 
 def _logspace(n: int) -> tuple[float, ...]:
@@ -91,8 +92,9 @@ def normalize_overrides(overrides: dict[str, Any]) -> tuple[tuple[str, Any], ...
 def ablation_variants() -> list[tuple[str, tuple[tuple[str, Any], ...]]]:
     """(label, overrides) of the ablation of DESIGN.md §4: the full method, without tempering,
     without the CRP (``frontend.use_crp=false``: the fixed null weight
-    ``frontend.fixed_null_weight`` instead), the old confirmation rule (``landmarks.rule=count``,
-    DESIGN.md §2.7 old, against docs/design-existence.md's existence probability), and each
+    ``frontend.fixed_null_weight`` instead), the soft-count confirmation rule
+    (``landmarks.rule=count``, DESIGN.md §2.7, against docs/design-existence.md's existence
+    probability), and each
     ``backend.mode``. The mode that is the default is the full method itself and gets no row of
     its own; so does the count rule if it were the default."""
     mode = default_value("backend.mode")
@@ -102,7 +104,7 @@ def ablation_variants() -> list[tuple[str, tuple[tuple[str, Any], ...]]]:
     out.append((f"no CRP (fixed null weight {null_w:g})", normalize_overrides(CRP_OFF)))
     count = normalize_overrides(COUNT_RULE)
     if count:
-        out.append(("count rule (DESIGN §2.7 old)", count))
+        out.append(("soft-count rule (DESIGN §2.7)", count))
     from bpda_slam.core.types import BackendMode
 
     for m in BackendMode:

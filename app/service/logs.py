@@ -44,7 +44,7 @@ OPEN_LOGS: Final = 8
 """Run logs kept open for frame requests (least recently used are closed)."""
 FRAME_CACHE_BYTES: Final = 64 * 1024 * 1024
 """Encoded frame states kept (a log never changes once it has its name, so a frame's JSON
-can be served again as it is; encoding one costs ~10 ms of CPU for ``sim:office``)."""
+can be served again as it is, and encoding one costs far more CPU than sending it)."""
 WRITER_QUIET_S: Final = 10.0
 """A file that is not a finished run log (no summary, or not readable) and was modified less
 than this long ago may still have a writer appending to it (``bpda-slam run --log`` into
