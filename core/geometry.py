@@ -150,9 +150,12 @@ def pose7_from_Ts(T: np.ndarray) -> np.ndarray:
 
 
 def Ts_from_pose7(p: np.ndarray) -> np.ndarray:
-    """Poses ``(n, 4, 4)`` from rows ``[px, py, pz, qx, qy, qz, qw]`` (quaternions normalised)."""
+    """Poses ``(n, 4, 4)`` from rows ``[px, py, pz, qx, qy, qz, qw]`` (quaternions normalised;
+    an all-zero quaternion reads as the identity rotation)."""
     p = np.asarray(p, dtype=float).reshape(-1, 7)
-    q = p[:, 3:] / np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
+    n = np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
+    n[n == 0] = 1.0
+    q = p[:, 3:] / n
     x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     T = np.zeros((len(p), 4, 4))
     T[:, 0, 0] = 1 - 2 * (y * y + z * z)

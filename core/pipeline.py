@@ -102,12 +102,12 @@ def long_lived_heap() -> Iterator[None]:
     """Collect cyclic garbage less often while a run is in progress.
 
     An estimator's state is long-lived: per detection a back-end registry entry, its factor
-    and its record, kept until the end, while a run creates almost no cycles. With Python's
-    default thresholds (700, 10, 10) the collector's full passes rescan all of it every
-    ~70,000 allocations once the heap has grown by a quarter; a first-generation threshold of
-    :data:`RUN_GC_THRESHOLD0` makes every pass about seven times rarer (docs/benchmarks.md
-    has the measurement). Cycles are still collected, later. The previous thresholds are
-    restored when the last concurrent run ends.
+    and its record, kept until the end. With Python's default thresholds (700, 10, 10) the
+    collector's full passes rescan all of it every 70,000 allocations (700 x 10 x 10), once
+    the heap has grown by a quarter, although a run creates almost no cycles, so those passes
+    are nearly all wasted work. A first-generation threshold of :data:`RUN_GC_THRESHOLD0`
+    makes every pass rarer by the ratio of the thresholds; cycles are still collected, later.
+    The previous thresholds are restored when the last concurrent run ends.
     """
     global _gc_runs, _gc_saved
     with _gc_lock:

@@ -17,34 +17,13 @@ from typing import Any
 
 import numpy as np
 
+from bpda_slam.core.geometry import Ts_from_pose7
 from bpda_slam.core.types import Detection, LandmarkStatus, SensorModel
 from bpda_slam.datasets.status import FileStatus
 
 from .closures import ClosureIndex
 from .run_index import new_index
 from .views import VIEW_CACHE, FrameSeries, FrameView, clamp_frame, frame_series
-
-
-def _T_from_pose7(p: np.ndarray) -> np.ndarray:
-    """``(N, 7)`` ``[x, y, z, qx, qy, qz, qw]`` to ``(N, 4, 4)``."""
-    p = np.asarray(p, dtype=float).reshape(-1, 7)
-    x, y, z, w = p[:, 3], p[:, 4], p[:, 5], p[:, 6]
-    n = np.sqrt(x * x + y * y + z * z + w * w)
-    n[n == 0] = 1.0
-    x, y, z, w = x / n, y / n, z / n, w / n
-    T = np.zeros((len(p), 4, 4))
-    T[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    T[:, 0, 1] = 2 * (x * y - z * w)
-    T[:, 0, 2] = 2 * (x * z + y * w)
-    T[:, 1, 0] = 2 * (x * y + z * w)
-    T[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    T[:, 1, 2] = 2 * (y * z - x * w)
-    T[:, 2, 0] = 2 * (x * z - y * w)
-    T[:, 2, 1] = 2 * (y * z + x * w)
-    T[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    T[:, :3, 3] = p[:, :3]
-    T[:, 3, 3] = 1.0
-    return T
 
 
 class LogInputs:
@@ -100,7 +79,7 @@ def _log_ground_truth(log: Any) -> np.ndarray | None:
         return None
     if n == 0 or any(t not in gt for t in range(n)):
         return None
-    return _T_from_pose7(np.array([np.asarray(gt[t], dtype=float)[:7] for t in range(n)]))
+    return Ts_from_pose7(np.array([np.asarray(gt[t], dtype=float)[:7] for t in range(n)]))
 
 
 def _expected_frames(log: Any) -> int:
