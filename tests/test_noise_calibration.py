@@ -1,4 +1,4 @@
-"""Noise calibration from re-observations (core/noise_calibration.py, DESIGN.md §2.9): the fit
+"""Noise calibration from re-observations (core/noise_calibration/, DESIGN.md §2.9): the fit
 recovers known scale factors on planar and 3D motion, honest covariances stay put, too little
 data keeps the stated model, and the estimator's switch replaces the back-end's factors."""
 

@@ -864,7 +864,7 @@ def test_a_log_that_fails_to_open_stops_the_server_it_started(tmp_path: Path) ->
 
 
 def test_meshes_are_closed_outward_and_on_the_unit_sphere() -> None:
-    """The landmark sphere and detection cube (built without trimesh, viewer/scene.py)."""
+    """The landmark sphere and detection cube (built without trimesh, viewer/scene_geometry.py)."""
     from bpda_slam.viewer.scene import _cube, _icosphere
 
     for (v, f), vertices, faces in ((_icosphere(2), 162, 320), (_cube(), 8, 12)):
