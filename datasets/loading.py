@@ -1,21 +1,23 @@
 """What every data set read from files uses: locating a file in the installed gtsam wheel, the
 on-disk cache directory and a file's fingerprint (the key of a cached result), parsing a file
-once per process, frames built on first access, and the parser of a spec's ``key=value``
-parameters.
+once per process, frames built on first access, atomic cache writes, and the parsers of a
+spec's ``key=value`` parameters.
 
-:mod:`.victoria_park`, :mod:`.kitti_stereo` and :mod:`.rgbd` import these; this module imports
-none of them.
+:mod:`.victoria_park`, :mod:`.kitti_stereo`, :mod:`.rgbd` and :mod:`.sim` import these; this
+module imports none of them.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, TypeVar, overload
 
 import numpy as np
+from pydantic import ValidationError
 
 from bpda_slam.core.types import Frame
 from bpda_slam.datasets.base import DatasetError
@@ -55,23 +57,16 @@ def file_fingerprint(path: Path) -> dict[str, Any]:
     return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "sha256": digest}
 
 
-class LazyFrames(Sequence[Frame]):
-    """A read-only sequence of ``n`` frames built by ``build(i)`` on first access and then kept
-    (a run, its metrics and its log all read the same objects; building every
-    :class:`~bpda_slam.core.types.Detection` up front would make opening slow)."""
-
-    def __init__(self, n: int, build: Callable[[int], Frame]) -> None:
-        self._build = build
-        self._cache: list[Frame | None] = [None] * n
+class FrameIndexing:
+    """Indexing and iteration of a read-only frame sequence over ``_frame(i)`` and
+    ``__len__`` (negative indices count from the end, slices give lists), shared by every
+    data set that builds its frames on first access."""
 
     def _frame(self, i: int) -> Frame:
-        f = self._cache[i]
-        if f is None:
-            f = self._cache[i] = self._build(i)
-        return f
+        raise NotImplementedError
 
     def __len__(self) -> int:
-        return len(self._cache)
+        raise NotImplementedError
 
     @overload
     def __getitem__(self, index: int) -> Frame: ...
@@ -92,6 +87,25 @@ class LazyFrames(Sequence[Frame]):
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self._frame(i)
+
+
+class LazyFrames(FrameIndexing, Sequence[Frame]):
+    """A read-only sequence of ``n`` frames built by ``build(i)`` on first access and then kept
+    (a run, its metrics and its log all read the same objects; building every
+    :class:`~bpda_slam.core.types.Detection` up front would make opening slow)."""
+
+    def __init__(self, n: int, build: Callable[[int], Frame]) -> None:
+        self._build = build
+        self._cache: list[Frame | None] = [None] * n
+
+    def _frame(self, i: int) -> Frame:
+        f = self._cache[i]
+        if f is None:
+            f = self._cache[i] = self._build(i)
+        return f
+
+    def __len__(self) -> int:
+        return len(self._cache)
 
 
 _MEMO: dict[tuple[str, ...], tuple[tuple[tuple[int, int], ...], Any]] = {}
@@ -152,6 +166,40 @@ def parse_params(
                 f"{family}: invalid value {text!r} for {key!r} ({help_text}): {exc}"
             ) from None
     return out
+
+
+def validation_problems(exc: ValidationError, params: dict[str, str]) -> list[str]:
+    """One sentence per error of a pydantic parameter model built from the string
+    ``params``: the unknown parameter, the invalid value and why, or a model-level check."""
+    problems = []
+    for err in exc.errors():
+        key = ".".join(str(x) for x in err["loc"])
+        if err["type"] == "extra_forbidden":
+            problems.append(f"unknown parameter {key!r}")
+        elif key:
+            problems.append(f"invalid value {params.get(key)!r} for {key!r}: {err['msg']}")
+        else:
+            problems.append(err["msg"].removeprefix("Value error, "))
+    return problems
+
+
+def save_npz_atomic(path: Path, arrays: dict[str, Any], compressed: bool = False) -> str | None:
+    """Write ``arrays`` to ``path`` as ``.npz`` atomically (a temporary file in the same
+    folder, then renamed), so a reader never sees half a cache file. Returns the reason it
+    failed, or ``None``."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except OSError as exc:
+        return str(exc)
+    return None
 
 
 def non_negative_int(text: str) -> int:

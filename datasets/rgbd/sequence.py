@@ -22,8 +22,6 @@ import hashlib
 import json
 import logging
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bpda_slam.core.geometry import T_inv, T_planar
-from bpda_slam.datasets.loading import cache_dir
+from bpda_slam.datasets.loading import cache_dir, save_npz_atomic, validation_problems
 from bpda_slam.datasets.sim.sensor import ClassifierModel, confusion_matrix
 from bpda_slam.datasets.sim.simulate import INITIAL_POSE_SIGMA, SimLog
 
@@ -90,15 +88,7 @@ def parse_params(scene: str, params: dict[str, str]) -> RgbdParams:
     try:
         return RgbdParams(**params)
     except ValidationError as exc:
-        problems = []
-        for err in exc.errors():
-            key = ".".join(str(x) for x in err["loc"])
-            if err["type"] == "extra_forbidden":
-                problems.append(f"unknown parameter {key!r}")
-            elif key:
-                problems.append(f"invalid value {params.get(key)!r} for {key!r}: {err['msg']}")
-            else:
-                problems.append(err["msg"].removeprefix("Value error, "))
+        problems = validation_problems(exc, params)
         valid = ", ".join(f"{k}={f.default}" for k, f in RgbdParams.model_fields.items())
         raise RgbdError(
             f"rgbd:{scene}: {'; '.join(problems)} (valid parameters with defaults: {valid})"
@@ -358,19 +348,7 @@ def _save(path: Path, key: str, seq: RgbdLog) -> str | None:
         lap_frames=np.array(seq.lap_frames),
         timing=np.array(json.dumps(seq.timing)),
     )
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    except OSError as exc:
-        return str(exc)
-    return None
+    return save_npz_atomic(path, arrays, compressed=True)
 
 
 def load_or_render(

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from bpda_slam.core.types import GroundTruthLandmark, SensorModel
 from bpda_slam.datasets.base import DatasetInfo, InMemoryDataset
+from bpda_slam.datasets.loading import validation_problems
 
 from . import world as W
 from .errors import SimError
@@ -316,15 +317,7 @@ def parse_params(name: str, params: dict[str, str]) -> SimParams:
     try:
         return preset.params(**params)
     except ValidationError as exc:
-        problems = []
-        for err in exc.errors():
-            key = ".".join(str(x) for x in err["loc"])
-            if err["type"] == "extra_forbidden":
-                problems.append(f"unknown parameter {key!r}")
-            elif key:
-                problems.append(f"invalid value {params.get(key)!r} for {key!r}: {err['msg']}")
-            else:
-                problems.append(err["msg"].removeprefix("Value error, "))
+        problems = validation_problems(exc, params)
         raise SimError(
             f"sim:{preset.name}: {'; '.join(problems)} "
             f"(valid parameters with defaults: {_valid_parameters(preset)})"

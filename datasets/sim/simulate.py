@@ -9,15 +9,15 @@ a 20,000-frame world costs arrays, not half a million Python objects, until it i
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import overload
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from bpda_slam.core.types import Detection, Frame, Odometry
 
+from ..loading import FrameIndexing
 from .sensor import ClassifierModel, DetectorModel, OdometryNoiseModel
 from .world import World
 
@@ -83,7 +83,7 @@ class SimLog:
         )
 
 
-class SimFrames(Sequence[Frame]):
+class SimFrames(FrameIndexing, Sequence[Frame]):
     """The frames of a :class:`SimLog` as a read-only sequence, built on first access and then
     kept (a run, its metrics and its log all read the same frames)."""
 
@@ -105,26 +105,6 @@ class SimFrames(Sequence[Frame]):
 
     def __len__(self) -> int:
         return self.log.num_frames
-
-    @overload
-    def __getitem__(self, index: int) -> Frame: ...
-
-    @overload
-    def __getitem__(self, index: slice) -> list[Frame]: ...
-
-    def __getitem__(self, index: int | slice) -> Frame | list[Frame]:
-        if isinstance(index, slice):
-            return [self._frame(i) for i in range(*index.indices(len(self)))]
-        i = int(index)
-        if i < 0:
-            i += len(self)
-        if not 0 <= i < len(self):
-            raise IndexError(f"frame index {index} out of range (0..{len(self) - 1})")
-        return self._frame(i)
-
-    def __iter__(self) -> Iterator[Frame]:
-        for i in range(len(self)):
-            yield self._frame(i)
 
 
 def _relative_steps(T_world_body: np.ndarray) -> np.ndarray:

@@ -3,15 +3,13 @@ recipe's version and the input file's size, modification time and SHA-256."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bpda_slam.datasets.loading import cache_dir, file_fingerprint
+from bpda_slam.datasets.loading import cache_dir, file_fingerprint, save_npz_atomic
 
 from .parse import VictoriaParkLog
 from .reference import Reference, solve_reference
@@ -66,19 +64,7 @@ def _save_cached(path: Path, key: str, gaussian: Reference, robust: Reference) -
         arrays[f"{n}_landmarks"] = ref.landmarks
         arrays[f"{n}_iterations"] = np.array(ref.iterations)
         arrays[f"{n}_error"] = np.array(ref.error)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    except OSError as exc:
-        return str(exc)
-    return None
+    return save_npz_atomic(path, arrays, compressed=False)
 
 
 def references(log: VictoriaParkLog, use_cache: bool = True) -> References:
