@@ -13,7 +13,7 @@ import enum
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import Generic, NamedTuple, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -472,3 +472,21 @@ class RunSummary:
 def frames_of(dataset: Sequence[Frame] | Dataset) -> Iterator[Frame]:
     """Iterate the frames of a data set in order."""
     yield from iter(dataset)
+
+
+_E = TypeVar("_E", bound=enum.Enum)
+
+
+class EnumCodes(Generic[_E]):
+    """One small-integer code per member of an enum, in declaration order: the one code table
+    of every flat-array encoding of records (the run-log writer process, its reader, the
+    viewer's step deltas). ``members[code]`` is the member, ``code[member]`` its code."""
+
+    def __init__(self, kind: type[_E]) -> None:
+        self.members: tuple[_E, ...] = tuple(kind)
+        self.code: dict[_E, int] = {m: i for i, m in enumerate(self.members)}
+
+
+DECISION_CODES = EnumCodes(Decision)
+LANDMARK_STATUS_CODES = EnumCodes(LandmarkStatus)
+EXISTENCE_EVENT_CODES = EnumCodes(ExistenceEvent)

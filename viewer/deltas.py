@@ -21,14 +21,14 @@ from typing import Any
 import numpy as np
 
 from bpda_slam.core.types import (
+    DECISION_CODES,
+    EXISTENCE_EVENT_CODES,
+    LANDMARK_STATUS_CODES,
     AssociationRecord,
     Candidate,
-    Decision,
-    ExistenceEvent,
     ExistenceStatistics,
     ExistenceUpdate,
     LandmarkState,
-    LandmarkStatus,
     StepResult,
 )
 
@@ -98,9 +98,9 @@ class DeltaEncoder:
         )
 
 
-_DECISIONS = tuple(Decision)
-_STATUSES = tuple(LandmarkStatus)
-_EVENTS = tuple(ExistenceEvent)
+_DECISIONS = DECISION_CODES.members
+_STATUSES = LANDMARK_STATUS_CODES.members
+_EVENTS = EXISTENCE_EVENT_CODES.members
 
 
 def _ids(values: Sequence[int | None]) -> tuple[np.ndarray, np.ndarray]:
@@ -141,9 +141,9 @@ def pack_deltas(deltas: Sequence[StepDelta]) -> dict[str, np.ndarray]:
     rec_gt, rec_gt_none = _ids([r.gt_landmark for r in recs])
     cand_lm, cand_lm_none = _ids([c.landmark for c in cands])
     cand_values = np.array([c[1:] for c in cands], dtype=float).reshape(-1, 6)
-    decision_code = {d: i for i, d in enumerate(_DECISIONS)}
-    status_code = {s: i for i, s in enumerate(_STATUSES)}
-    event_code = {e: i for i, e in enumerate(_EVENTS)}
+    decision_code = DECISION_CODES.code
+    status_code = LANDMARK_STATUS_CODES.code
+    event_code = EXISTENCE_EVENT_CODES.code
     ups = [u for d in deltas for u in d.existence]
     stats = [d.sensor_statistics for d in deltas]
     have = [s is not None for s in stats]

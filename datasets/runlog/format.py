@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from typing import Final
 
-from bpda_slam.core.types import LandmarkStatus
+from bpda_slam.core.types import LANDMARK_STATUS_CODES
 
 RUNLOG_FORMAT_VERSION: Final = "1"
 
@@ -87,16 +87,8 @@ _MESSAGE_JSON: Final = "json"
 _SCHEMA_JSON: Final = "jsonschema"
 _PROTOBUF: Final = "protobuf"
 
-_STATUS_CODES: Final = {
-    LandmarkStatus.TENTATIVE.value: 0,
-    LandmarkStatus.CONFIRMED.value: 1,
-    LandmarkStatus.DISCARDED.value: 2,
-}
-_STATUS_BY_CODE: Final = (
-    LandmarkStatus.TENTATIVE,
-    LandmarkStatus.CONFIRMED,
-    LandmarkStatus.DISCARDED,
-)
+_STATUS_CODES: Final = {st.value: k for st, k in LANDMARK_STATUS_CODES.code.items()}
+_STATUS_BY_CODE: Final = LANDMARK_STATUS_CODES.members
 _REMOVED: Final = 3  # the landmark was removed in that frame
 
 

@@ -17,15 +17,15 @@ from typing import IO, Any, Final
 import numpy as np
 
 from bpda_slam.core.types import (
+    DECISION_CODES,
+    LANDMARK_STATUS_CODES,
     AssociationRecord,
     Candidate,
-    Decision,
     Detection,
     ExistenceStatistics,
     ExistenceUpdate,
     Frame,
     LandmarkState,
-    LandmarkStatus,
     StepResult,
 )
 
@@ -121,10 +121,10 @@ class _WriterProcess:
             self._stderr.close()
 
 
-_DECISIONS: Final = tuple(Decision)
-_DECISION_CODE: Final = {d: k for k, d in enumerate(_DECISIONS)}
-_LM_STATUS: Final = tuple(LandmarkStatus)
-_LM_STATUS_CODE: Final = {st: k for k, st in enumerate(_LM_STATUS)}
+_DECISIONS: Final = DECISION_CODES.members
+_DECISION_CODE: Final = DECISION_CODES.code
+_LM_STATUS: Final = LANDMARK_STATUS_CODES.members
+_LM_STATUS_CODE: Final = LANDMARK_STATUS_CODES.code
 
 
 def _pack_step(r: StepResult, f: Frame) -> tuple[Any, ...]:
