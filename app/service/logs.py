@@ -32,7 +32,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from bpda_slam.datasets.runlog import jsonable
+from bpda_slam.datasets.runlog import jsonable, record_fields
 
 LOG_NAME_RE: Final = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,122}\.mcap$")
 NAME_RULE: Final = (
@@ -131,33 +131,10 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 
 def record_dict(r: Any) -> dict[str, Any]:
-    """One :class:`~bpda_slam.core.types.AssociationRecord` (DESIGN.md §2.8) as JSON, with the
-    field names of the run log's ``/bpda/associations`` channel plus ``frame``."""
-    return {
-        "frame": int(r.frame),
-        "index": int(r.index),
-        "decision": r.decision.value,
-        "landmark": None if r.landmark is None else int(r.landmark),
-        "candidates": [
-            {
-                "landmark": None if c.landmark is None else int(c.landmark),
-                "d2": None if c.landmark is None else c.d2,
-                "prior": c.prior,
-                "log_geometric": c.log_geometric,
-                "log_semantic": c.log_semantic,
-                "posterior": c.posterior,
-                "tempered_posterior": c.tempered_posterior,
-            }
-            for c in r.candidates
-        ],
-        "entropy": r.entropy,
-        "ambiguous": bool(r.ambiguous),
-        "tempered": bool(r.tempered),
-        "alpha_t": r.alpha_t,
-        "position_world": np.asarray(r.position_world).tolist(),
-        "gt_landmark": None if r.gt_landmark is None else int(r.gt_landmark),
-        "has_gt": bool(r.has_gt),
-    }
+    """One :class:`~bpda_slam.core.types.AssociationRecord` (DESIGN.md §2.8) as JSON: the run
+    log's ``/bpda/associations`` object (:func:`~bpda_slam.datasets.runlog.record_fields`,
+    unrounded) plus ``frame``."""
+    return {"frame": int(r.frame), **record_fields(r)}
 
 
 def frame_dict(state: Any, num_frames: int, trajectory: bool = True) -> dict[str, Any]:

@@ -71,6 +71,7 @@ from .decode import _parse_landmarks as _parse_landmarks
 from .decode import _parse_poses as _parse_poses
 from .encode import _ellipsoids as _ellipsoids
 from .encode import jsonable as jsonable
+from .encode import record_fields as record_fields
 from .format import _STATUS_CODES as _STATUS_CODES
 from .format import (
     ASSOCIATIONS_TOPIC,

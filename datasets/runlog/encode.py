@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Final
 
 import numpy as np
@@ -81,37 +81,55 @@ def _g7s(values: Iterable[float]) -> list[float]:
     return [float(f"{x:.7g}") if math.isfinite(x) else x for x in values]
 
 
+def _same(x: Any) -> Any:
+    return x
+
+
+def record_fields(
+    r: AssociationRecord,
+    num: Callable[[float], Any] = _same,
+    point: Callable[[np.ndarray], list[Any]] | None = None,
+) -> dict[str, Any]:
+    """One :class:`~bpda_slam.core.types.AssociationRecord` (DESIGN.md §2.8) as the JSON object
+    of the run log's ``/bpda/associations`` channel, its one JSON codec (the reader is
+    ``decode._record``; the service serves the same object). ``num`` converts each float (the
+    log rounds them, :func:`_g7`), ``point`` the world position (default: a list)."""
+    cands = [
+        {
+            "landmark": None if c.landmark is None else int(c.landmark),
+            "d2": None if c.landmark is None else num(c.d2),
+            "prior": num(c.prior),
+            "log_geometric": num(c.log_geometric),
+            "log_semantic": num(c.log_semantic),
+            "posterior": num(c.posterior),
+            "tempered_posterior": num(c.tempered_posterior),
+        }
+        for c in r.candidates
+    ]
+    return {
+        "index": int(r.index),
+        "decision": r.decision.value,
+        "landmark": None if r.landmark is None else int(r.landmark),
+        "candidates": cands,
+        "entropy": num(r.entropy),
+        "ambiguous": bool(r.ambiguous),
+        "tempered": bool(r.tempered),
+        "alpha_t": num(r.alpha_t),
+        "position_world": (
+            np.asarray(r.position_world).tolist() if point is None else point(r.position_world)
+        ),
+        "gt_landmark": None if r.gt_landmark is None else int(r.gt_landmark),
+        "has_gt": bool(r.has_gt),
+    }
+
+
+def _logged_point(p: np.ndarray) -> list[float]:
+    return _g7s(p.tolist())
+
+
 def _records_json(frame: int, stamp: float, records: Sequence[AssociationRecord]) -> bytes:
     """The ``bpda.AssociationRecords`` message of one frame (every field of every record)."""
-    out = []
-    for r in records:
-        cands = [
-            {
-                "landmark": None if c.landmark is None else int(c.landmark),
-                "d2": None if c.landmark is None else _g7(c.d2),
-                "prior": _g7(c.prior),
-                "log_geometric": _g7(c.log_geometric),
-                "log_semantic": _g7(c.log_semantic),
-                "posterior": _g7(c.posterior),
-                "tempered_posterior": _g7(c.tempered_posterior),
-            }
-            for c in r.candidates
-        ]
-        out.append(
-            {
-                "index": int(r.index),
-                "decision": r.decision.value,
-                "landmark": None if r.landmark is None else int(r.landmark),
-                "candidates": cands,
-                "entropy": _g7(r.entropy),
-                "ambiguous": bool(r.ambiguous),
-                "tempered": bool(r.tempered),
-                "alpha_t": _g7(r.alpha_t),
-                "position_world": _g7s(r.position_world.tolist()),
-                "gt_landmark": None if r.gt_landmark is None else int(r.gt_landmark),
-                "has_gt": bool(r.has_gt),
-            }
-        )
+    out = [record_fields(r, _g7, _logged_point) for r in records]
     return _dumps({"frame": frame, "stamp": stamp, "records": out})
 
 
