@@ -129,8 +129,8 @@ def pack_deltas(deltas: Sequence[StepDelta]) -> dict[str, np.ndarray]:
     """A batch of :class:`StepDelta` as a few flat arrays (what a re-run worker sends).
 
     Pickling the per-step objects (a record, candidates and landmark states with small
-    arrays each) cost the worker ~0.6 s of a 1,200-frame re-run, taken from the estimator by
-    the queue's feeder thread; a dict of flat arrays pickles at memory speed. Per step the
+    arrays each) takes the worker's time from the estimator through the queue's feeder
+    thread (docs/benchmarks.md); a dict of flat arrays pickles at memory speed. Per step the
     counts of moved positions, landmark changes, removals and records; per record its
     number of candidates. :func:`unpack_deltas` inverts it exactly."""
     recs = [r for d in deltas for r in d.associations]

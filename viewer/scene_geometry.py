@@ -115,7 +115,7 @@ def _icosphere(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Unit icosphere ``(vertices (V, 3) float32, faces (F, 3) uint32)``, faces
     counter-clockwise seen from outside: an icosahedron whose triangles are split in four
     ``subdivisions`` times, the new vertices pushed onto the sphere. (Built here rather than
-    with trimesh, whose import with scipy's costs ~0.6 s of the viewer's start.)"""
+    with trimesh, whose import with scipy's would lengthen the viewer's start.)"""
     g = (1.0 + 5.0**0.5) / 2.0
     v = [
         (-1, g, 0), (1, g, 0), (-1, -g, 0), (1, -g, 0),

@@ -61,8 +61,8 @@ class SessionPanel:
     # -- GUI ---------------------------------------------------------------------------
 
     def _build_gui(self) -> None:
-        # No icons: viser reads each from a 21,000-entry zip archive on first use, which cost
-        # about 0.9 s of the first browser's session for five icons.
+        # No icons: viser reads each from a 21,000-entry zip archive on first use, which
+        # delays the first browser's session (docs/benchmarks.md).
         gui = self.client.gui
         gui.configure_theme(control_width="large", show_share_button=False)
         try:

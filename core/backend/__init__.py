@@ -9,17 +9,17 @@ iSAM2's remove-indices argument (STYLE.md "Clean incremental GTSAM updates").
 
 **How semantic factors reach iSAM2.** A ``gtsam.CustomFactor`` evaluated by iSAM2 costs time
 proportional to the *whole* estimate on every call: the Python binding copies iSAM2's
-``Values`` (all poses and landmarks) into a new Python object for each callback (measured:
-0.4 ms per call with 1,000 poses in iSAM2, 2 ms with 5,000, 13 ms with 20,000; a built-in
-factor costs microseconds). So by default (``linearize_in_python=True``) the back-end
+``Values`` (all poses and landmarks) into a new Python object for each callback, so its cost
+grows with the map while a built-in factor's does not (docs/benchmarks.md, "Measurements
+behind the code's choices"). So by default (``linearize_in_python=True``) the back-end
 linearises each semantic factor itself, on Python-owned copies of iSAM2's linearisation point,
 and gives iSAM2 the result as a ``gtsam.LinearContainerFactor`` (C++: iSAM2 moves its
 right-hand side with the variables, first order, without calling Python). The max-mixture
 rule "at every linearisation the cheapest component wins" is kept by re-linearising, in every
 update, the semantic factors of exactly the variables iSAM2 relinearises in it (read from its
 deltas before the update; :meth:`Backend._refresh_relinearized`), at iSAM2's new
-linearisation point: the same dynamics as a ``CustomFactor`` in iSAM2 (measured: the same
-number of relinearised variables per update). :meth:`Backend.finalize` re-linearises
+linearisation point: the same dynamics as a ``CustomFactor`` in iSAM2 (the same
+relinearised variables per update). :meth:`Backend.finalize` re-linearises
 everything, so the exported estimate is the batch optimum (to 1e-7 in the tests). The linear
 factor involves only the winning component's keys (``[X(t), L(j)]``, or ``[L(j)]`` when
 decoupled): a landmark that wins nowhere is simply not in iSAM2 (it cannot make the system
@@ -45,8 +45,8 @@ landmark). A long open trajectory is a real case with GTSAM's default Cholesky
 factorisation: an odometry-only chain of 5,000 poses is reported "nearly indeterminate" in
 one batch (~3,400 incrementally), and a 2,000-frame corridor with landmarks needed 45
 recoveries from frame 754 on. iSAM2 with QR factorisation solved all of these without one,
-but QR costs about four times as much per update as Cholesky on a revisiting indoor map
-(measured on ``sim:office``: 27 ms against 7 ms mean update). So the default
+but QR costs several times as much per update as Cholesky on a revisiting indoor map
+(docs/benchmarks.md, "Measurements behind the code's choices"). So the default
 ``factorization="AUTO"`` factorises with Cholesky and, the first time GTSAM reports an
 indeterminate system, rebuilds iSAM2 with QR from the registry (no prior added) and keeps QR
 for the rest of the run (``qr_fallbacks`` counts it); weak priors are the next step only if

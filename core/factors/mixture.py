@@ -268,8 +268,8 @@ class MaxMixtureFactor:
         """Winner ``k``, its whitened residual ``W_k e_k``, body-frame landmark points ``q``,
         the cost of every component and the pose's matrix rows.
 
-        Scalar Python arithmetic on 3-vectors: at these sizes it is several times faster than
-        numpy's per-call overhead. ``W_k`` is lower triangular.
+        Scalar Python arithmetic on 3-vectors: at these sizes numpy's per-call overhead costs
+        more than the arithmetic. ``W_k`` is lower triangular.
         """
         rows = values.atPose3(self._xkey).matrix().tolist()
         r00, r01, r02, t0 = rows[0]

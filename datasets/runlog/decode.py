@@ -155,7 +155,8 @@ def _detections(items: list[dict[str, Any]], K: int) -> tuple[Detection, ...]:
     """``Detection`` objects of a ``/detections`` message. The arrays are built and checked a
     message at a time (finite, shapes, symmetric covariances with positive pivots,
     probabilities summing to 1) and the objects made without repeating the per-object checks
-    (~0.1 ms each); anything unusual goes through the regular, checking constructor."""
+    (docs/benchmarks.md, "Measurements behind the code's choices"); anything unusual goes
+    through the regular, checking constructor."""
     m = len(items)
     if m == 0:
         return ()

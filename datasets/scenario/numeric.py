@@ -47,8 +47,9 @@ def _is_spd_flat(a: Sequence[float], n: int) -> bool:
 
 
 def _T_from_quat(translation: Sequence[float], quat_xyzw: Sequence[float]) -> np.ndarray:
-    """``core.geometry.T_from_quat`` in pure Python (same norm rule and error; the scipy
-    version costs ~0.1 ms, too much per frame of a 20,000-frame file)."""
+    """``core.geometry.T_from_quat`` in pure Python (same norm rule and error; scipy's call
+    overhead per pose is too much for long files: docs/benchmarks.md, "Measurements behind
+    the code's choices")."""
     x, y, z, w = (float(v) for v in quat_xyzw)
     norm = math.sqrt(x * x + y * y + z * z + w * w)
     if not math.isfinite(norm) or abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
@@ -67,7 +68,8 @@ def _T_from_quat(translation: Sequence[float], quat_xyzw: Sequence[float]) -> np
 
 def _quat_from_T(T: np.ndarray) -> list[float]:
     """``core.geometry.quat_from_T`` (``[qx, qy, qz, qw]``, ``qw >= 0``) in pure Python for a
-    rotation that is orthonormal (Shepperd's method; the scipy version costs ~0.1 ms)."""
+    rotation that is orthonormal (Shepperd's method; for the same reason as
+    :func:`_T_from_quat`)."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = T[:3, :3].tolist()
     trace = r00 + r11 + r22
     if trace >= max(r00, r11, r22):
@@ -101,9 +103,10 @@ def _trusted(cls: type[_T], **values: Any) -> _T:
     """Build a frozen core dataclass without re-running its ``__post_init__`` checks.
 
     Only for values this module has already checked with the same rules and normalised the
-    same way (``Detection``'s own checks cost ~0.2 ms each: a 20,000-frame file would take
-    tens of seconds). Fields not given take their defaults, as with the regular constructor;
-    a test compares both constructions field by field.
+    same way (``Detection``'s own checks per object would dominate reading a long file:
+    docs/benchmarks.md, "Measurements behind the code's choices"). Fields not given take
+    their defaults, as with the regular constructor; a test compares both constructions
+    field by field.
     """
     names, defaults, factories = _field_info(cls)
     state = {**defaults, **values}
