@@ -293,13 +293,14 @@ def evaluate_cmd(
     metrics_json: Annotated[str | None, typer.Option("--metrics-json", help="FILE or -")] = None,
 ) -> None:
     """Compute the metrics of an exported result against a scenario's ground truth."""
-    from bpda_slam.app.run import RunError, compute_metrics, summary_from_export
+    from bpda_slam.app.run import RunError, summary_from_export
+    from bpda_slam.core.pipeline import run_metrics
     from bpda_slam.datasets.registry import DatasetError, open_dataset
 
     try:
         ds = open_dataset(scenario)
         summary, cfg = summary_from_export(result, ds)
-        metrics = compute_metrics(ds, summary, cfg)
+        metrics = run_metrics(ds, summary, cfg)
     except (RunError, DatasetError, ValueError) as exc:
         _fail(str(exc))
     if metrics_json == "-":

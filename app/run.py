@@ -25,7 +25,7 @@ from bpda_slam.core.config import (
     user_keys,
 )
 from bpda_slam.core.geometry import T_from_quat, quat_from_T
-from bpda_slam.core.pipeline import RunOutcome, run_estimator, run_metrics
+from bpda_slam.core.pipeline import RunOutcome, run_estimator
 from bpda_slam.core.types import Dataset, RunSummary, Sink
 from bpda_slam.datasets.base import dataset_settings
 from bpda_slam.datasets.registry import open_dataset
@@ -103,11 +103,6 @@ def describe_dataset_settings(dataset: Dataset, config: Config, enabled: bool = 
     )
 
 
-def compute_metrics(dataset: Dataset, summary: RunSummary, config: Config) -> dict[str, Any]:
-    """DESIGN.md §5 metrics of a finished run against the data set's ground truth."""
-    return run_metrics(dataset, summary, config)
-
-
 def run(
     dataset: Dataset | str,
     config: Config,
@@ -180,7 +175,8 @@ def write_tum(summary: RunSummary, path: str | Path) -> None:
 
 
 def summary_from_export(path: str | Path, dataset: Dataset) -> tuple[RunSummary, Config]:
-    """Rebuild what :func:`compute_metrics` needs from a result export (``bpda-slam evaluate``)."""
+    """Rebuild what :func:`~bpda_slam.core.pipeline.run_metrics` needs from a result export
+    (``bpda-slam evaluate``)."""
     from bpda_slam.core.config import load_config
     from bpda_slam.core.types import LandmarkState, LandmarkStatus
 
