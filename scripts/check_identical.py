@@ -11,7 +11,7 @@ installed command line into a folder, then compares two such folders value for v
 The jobs (``--victoria-park`` adds the real Victoria Park run, which takes minutes):
 
 - ``bpda-slam run sim:office``, ``sim:clutter`` and ``sim:loop?frames=600``, each with
-  ``--export``, ``--metrics-json`` and ``--log``;
+  ``--out`` (the export), ``--metrics-json`` and ``--log``;
 - ``bpda-slam convert sim:office --format ros2 --out BAG`` and ``bpda-slam run BAG --ros2``
   with the same three outputs;
 - ``bpda-slam convert sim:office --format scenario --out FILE`` and ``bpda-slam run FILE``
@@ -151,7 +151,7 @@ def _commands(job: Job, cli: str) -> list[list[str]]:
             "run",
             source,
             *job.run_args,
-            "--export",
+            "--out",
             files["export"],
             "--metrics-json",
             files["metrics"],

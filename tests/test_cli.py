@@ -51,7 +51,7 @@ def test_simulate_writes_a_valid_scenario(tmp_path: Path) -> None:
 
 
 def test_run_on_a_scenario_from_an_independent_writer(tmp_path: Path, monkeypatch) -> None:
-    """The plain-mcap writer of docs/formats.md (not the project's writer), then run --export."""
+    """The plain-mcap writer of docs/formats.md (not the project's writer), then run --out."""
     text = (ROOT / "docs" / "formats.md").read_text()
     section = text[text.index("## Scenario files") :]
     code = section[section.index("```python\n") + len("```python\n") :]
@@ -61,7 +61,7 @@ def test_run_on_a_scenario_from_an_independent_writer(tmp_path: Path, monkeypatc
         [
             "run",
             "my_run.mcap",
-            "--export",
+            "--out",
             "r.json",
             "--trajectory-tum",
             "t.txt",
@@ -93,7 +93,7 @@ def test_evaluate_reproduces_the_run_metrics(tmp_path: Path) -> None:
             str(scen),
             "--strategy",
             "nn",
-            "--export",
+            "--out",
             str(tmp_path / "r.json"),
             "--metrics-json",
             str(tmp_path / "m.json"),

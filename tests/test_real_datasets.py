@@ -170,7 +170,7 @@ def test_victoria_park_states_its_odometry_units(vp_full: InMemoryDataset, tmp_p
 
     runner = CliRunner()
     out = tmp_path / "r.json"
-    args = ["run", "victoria-park?frames=40", "--export", str(out), "--metrics-json", "-"]
+    args = ["run", "victoria-park?frames=40", "--out", str(out), "--metrics-json", "-"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     assert "applying settings of its data" in res.stderr and "relative_pose_scale" in res.stderr
