@@ -212,7 +212,7 @@ def test_demo_takes_strategy_and_set() -> None:
     args = ["--strategy", "nn", "--set", "tempering.enabled=false", "--set", "calibration.mode=off"]
     demo = _ok(["demo", WORLD, "--no-view", *args])
     assert f"nn on {WORLD}" in demo
-    assert "strategy nn; tempering.enabled=False, calibration.mode=off" in demo
+    assert 'strategy nn; tempering.enabled=false, calibration.mode="off"' in demo
     run = _ok(["run", WORLD, *args])
     default = _ok(["demo", WORLD, "--no-view"])
     assert _table(demo) == _table(run) and _table(demo)["noise calibration"] == "off"
@@ -268,6 +268,42 @@ def test_inspect_prints_text_by_default_and_json_with_json(
     if kind == "scenario":
         assert info["detections"] > 0 and info["noise_calibration"]["summary"]
         assert "noise calibration: " in text
+
+
+def test_file_kind_tells_every_kind_apart(files: dict[str, Path], tmp_path: Path) -> None:
+    """From the first bytes and the records before the first message: a plain MCAP file
+    with a message and no bpda metadata is no run log, a file cut after its header is
+    undecided, and a run log cut short is still a run log."""
+    from mcap.writer import Writer
+
+    from bpda_slam.app.cli.files import Kind, file_kind
+
+    expected = {
+        "log": Kind.RUN_LOG,
+        "scenario": Kind.SCENARIO,
+        "bag": Kind.ROS2_BAG,
+        "export": Kind.JSON,
+        "text": Kind.TEXT,
+        "dir": Kind.DIRECTORY,
+        "missing": Kind.MISSING,
+    }
+    assert {k: file_kind(files[k]) for k in expected} == expected
+    plain = tmp_path / "plain.mcap"
+    with open(plain, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="test")
+        channel = w.register_channel("/x", "json", w.register_schema("x", "jsonschema", b"{}"))
+        w.add_message(channel, log_time=0, data=b"{}", publish_time=0)
+        w.finish()
+    assert file_kind(plain) is Kind.OTHER_MCAP
+    data = files["log"].read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 3])
+    assert file_kind(tmp_path / "cut.mcap") is Kind.RUN_LOG
+    scen = files["scenario"].read_bytes()
+    (tmp_path / "head.mcap").write_bytes(scen[:40])
+    assert file_kind(tmp_path / "head.mcap") is Kind.MCAP
+    (tmp_path / "bin.dat").write_bytes(bytes(range(256)) * 4)
+    assert file_kind(tmp_path / "bin.dat") is Kind.BINARY
 
 
 EXPORT = "a result export (JSON written by `run --out`)"
@@ -406,6 +442,23 @@ def test_view_on_a_scenario_runs_it_first_then_serves_the_run(files: dict[str, P
     finally:
         view.stop()
     assert not run_log.exists() and not run_log.parent.exists()
+
+
+def test_a_view_stopped_during_its_run_removes_the_temporary_log(tmp_path: Path) -> None:
+    scenario = tmp_path / "long.mcap"
+    _ok(["simulate", "office?frames=400", "--out", str(scenario)])
+    view = ViewProcess([str(scenario)], tmp_path)
+    try:
+        deadline = time.monotonic() + 120
+        while "temporary run log" not in view.output() and time.monotonic() < deadline:
+            assert view.proc.poll() is None, view.output()
+            time.sleep(0.05)
+        notice = re.search(r"temporary run log (\S+\.mcap)", view.output())
+        assert notice, view.output()
+        assert "bpda-slam viewer (" not in view.output()  # still running the estimator
+    finally:
+        view.stop()
+    assert not Path(notice.group(1)).parent.exists(), view.output()
 
 
 def test_view_strategy_on_two_logs_is_refused(files: dict[str, Path]) -> None:

@@ -157,7 +157,6 @@ def estimator_config(
         )
     except (ConfigError, RunError, ValueError) as exc:
         fail(str(exc))
-        raise  # unreachable: fail exits
 
 
 def open_data(spec: str, *, seed: int | None = None, ros2: dict | None = None) -> Dataset:
@@ -175,7 +174,6 @@ def open_data(spec: str, *, seed: int | None = None, ros2: dict | None = None) -
         return open_dataset(spec, seed=seed, ros2=ros2)
     except (DatasetError, ValueError, OSError) as exc:
         fail(named(spec, exc) if is_path else str(exc))
-        raise  # unreachable: fail exits
 
 
 def report_skips(ds: object) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import enum
 import os
 from pathlib import Path
+from typing import NoReturn
 
 import typer
 
@@ -37,6 +38,7 @@ class Kind(enum.Enum):
     JSON = "a JSON file"
     TEXT = "a text file"
     BINARY = "a binary file that is not MCAP"
+    UNREADABLE = "a file that cannot be read"
 
 
 RESULT_EXPORT = "a result export (JSON written by `run --out`)"
@@ -54,7 +56,7 @@ LOG_KINDS = frozenset({Kind.RUN_LOG, Kind.MCAP})
 """Kinds the run-log reader is tried on (an undecided MCAP file gets the reader's own words)."""
 
 
-def fail(message: str, code: int = 2) -> None:
+def fail(message: str, code: int = 2) -> NoReturn:
     """Print ``error: message`` on stderr and exit with ``code`` (2: bad input)."""
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
@@ -77,10 +79,10 @@ def file_kind(path: str | os.PathLike[str]) -> Kind:
     try:
         with open(p, "rb") as fh:
             head = fh.read(SNIFF_BYTES)
+        if head.startswith(MAGIC):
+            return _mcap_kind(p)
     except OSError:
-        return Kind.BINARY
-    if head.startswith(MAGIC):
-        return _mcap_kind(p)
+        return Kind.UNREADABLE
     try:
         text = head.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -115,9 +117,11 @@ def _mcap_kind(path: Path) -> Kind:
 
 
 def looks_like_path(spec: str) -> bool:
-    """Whether a data set argument names a file (as ``open_dataset`` decides) rather than a
-    registered data set."""
-    return spec.endswith(".mcap") or os.path.exists(spec) or os.sep in spec
+    """Whether a data set argument names a file (as ``open_dataset`` decides, or a path such
+    as ``data/run``) rather than a registered data set (``family:name?key=value``)."""
+    if spec.endswith(".mcap") or os.path.exists(spec):
+        return True
+    return os.sep in spec and not any(c in spec for c in ":?")
 
 
 def wrong_kind(path: str | os.PathLike[str], expected: str, kind: Kind) -> str:
@@ -174,5 +178,4 @@ def one_out(out: Path | None, alias: Path | None, alias_name: str) -> Path:
     target = out if out is not None else alias
     if target is None:
         fail("missing option --out (-o): the file to write")
-        raise AssertionError  # unreachable: fail exits
     return target

@@ -45,11 +45,14 @@ def inspect_cmd(
         return
     from bpda_slam.datasets.runlog import RunLogError, summarize_log
 
-    try:
-        summary = summarize_log(path)
-    except RunLogError as log_error:
-        if kind is Kind.RUN_LOG:
-            fail(named(path, log_error))
+    summary = None
+    if kind is not Kind.SCENARIO:
+        try:
+            summary = summarize_log(path)
+        except RunLogError as log_error:
+            if kind is Kind.RUN_LOG:
+                fail(named(path, log_error))
+    if summary is None:
         info = _scenario_info(path)
         if as_json:
             _echo_json(info)

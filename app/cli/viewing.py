@@ -4,6 +4,7 @@ viewer) and ``serve`` (the HTTP service)."""
 from __future__ import annotations
 
 import contextlib
+import json
 import shutil
 import tempfile
 from pathlib import Path
@@ -77,6 +78,7 @@ def view_cmd(
         return
     ds = open_data(str(log))
     cfg = estimator_config(ds, strategy, config, set_)
+    stop_on_sigterm()  # a SIGTERM during the run, too, removes the temporary log
     tmp = Path(tempfile.mkdtemp(prefix="bpda-view-"))
     try:
         run_log = tmp / f"{log.stem}.{cfg.strategy.value}.mcap"
@@ -188,7 +190,8 @@ def demo_cmd(
         outcome = run(ds, cfg, [ProgressSink(title)])
         print_metrics(outcome.metrics, title)
         return
-    # Without a choice the viewer resolves the default configuration itself, as it always did.
+    # Without a choice the viewer resolves the default configuration itself; with one, the
+    # data set is opened here too, for its own settings (build_config) and to fail early.
     cfg = estimator_config(open_data(dataset), strategy, config, set_) if chosen else None
     if cfg is not None:
         _echo_settings(cfg, set_)
@@ -214,10 +217,10 @@ def _echo_settings(cfg: Config, overrides: list[str] | None) -> None:
 
     values = []
     for key in override_pairs(list(overrides or [])):
-        node: object = cfg
+        node: object = cfg.model_dump(mode="json")
         for part in key.split("."):
-            node = getattr(node, part)
-        values.append(f"{key}={getattr(node, 'value', node)}")
+            node = node.get(part) if isinstance(node, dict) else None
+        values.append(f"{key}={json.dumps(node)}")
     typer.secho(
         f"strategy {cfg.strategy.value}" + ("; " + ", ".join(values) if values else ""),
         fg=typer.colors.CYAN,
