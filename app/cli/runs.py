@@ -158,7 +158,7 @@ def evaluate_cmd(
     ],
     scenario: Annotated[
         str,
-        typer.Option("--scenario", help="the scenario (.mcap or name) it ran on (required)"),
+        typer.Option("--scenario", help="the scenario (.mcap or name) it ran on"),
     ],
     metrics_json: Annotated[
         str | None,
