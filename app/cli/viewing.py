@@ -69,7 +69,7 @@ def view_cmd(
     """
     if other is not None:
         if strategy or config or set_:
-            fail("--strategy, --config and --set apply to one FILE; two run logs are shown as run")
+            fail("--strategy, --config and --set apply to one FILE; two logs are shown as they ran")
         _view_pair(log, other, host, port)
         return
     kind = require(log, INSPECTABLE, VIEWABLE)
