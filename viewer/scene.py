@@ -21,6 +21,7 @@ from bpda_slam.core.types import (
     SensorModel,
 )
 
+from .camera import CameraPose, pixel_floor
 from .closures import ClosureCandidate, closure_segments
 from .run_index import Contribution
 from .scene_geometry import (
@@ -47,12 +48,14 @@ from .style import (
     GHOST_COLOR,
     GRID_MAJOR,
     GRID_MINOR,
-    GT_COLOR,
+    GT_LANDMARK_LIGHTEN,
+    GT_TRAJECTORY_COLOR,
     HIGHLIGHT_COLOR,
     PALETTE,
     decision_kind,
     is_false_positive,
     landmark_style,
+    lighten,
 )
 from .style import legend_html as legend_html
 from .views import FrameView
@@ -61,6 +64,9 @@ DETECTION_SIZE = 0.22
 """Metres: the side of a detection's cube."""
 GT_LANDMARK_SIZE = 0.3
 """Metres: the side of a ground-truth object's wire box."""
+RESCALE_CHANGE = 0.05
+"""A camera move redraws the landmarks' sizes when a floored half-axis changes by more than
+this fraction."""
 
 
 @dataclass
@@ -131,6 +137,44 @@ class SceneLayers:
         self._sel_rings = LineSegments(scene, "/selection/ellipsoids", 2.5)
         self._closures = LineSegments(scene, "/loop_closures/pairs", 3.0)
         self.closure_segments = 0  # segments drawn last (tests)
+        self._camera: CameraPose | None = None
+        self._focal_px = 0.0
+        self._lm_means = np.zeros((0, 3))
+        self._lm_axes = np.zeros((0, 3))
+        self.landmark_scales = np.zeros((0, 3))
+        """Half-axes drawn last: the 3-sigma ones raised to the pixel floor."""
+
+    # -- the pixel floor -----------------------------------------------------------------
+
+    def set_camera(self, camera: CameraPose | None, focal_px: float) -> None:
+        """The camera the landmarks are seen from (their pixel floor, docs/viewer.md)."""
+        self._camera = camera
+        self._focal_px = float(focal_px)
+
+    def floor_axes(self, means: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """``axes`` ``(L, 3)`` raised to the pixel floor at ``means`` (unchanged without a
+        camera)."""
+        if self._camera is None:
+            return np.asarray(axes, dtype=float).reshape(-1, 3)
+        return pixel_floor(means, axes, self._camera, self._focal_px)
+
+    def _floor_of(self, means: np.ndarray) -> np.ndarray:
+        """The floor half-axis ``(L,)`` at each of ``means`` (zeros without a camera)."""
+        m = np.asarray(means, dtype=float).reshape(-1, 3)
+        return self.floor_axes(m, np.zeros((len(m), 3)))[:, 0]
+
+    def rescale_landmarks(self) -> bool:
+        """Redraw the landmarks' sizes for the current camera when the floor moved them by
+        more than :data:`RESCALE_CHANGE`; True if it did."""
+        if not len(self._lm_means):
+            return False
+        new = self.floor_axes(self._lm_means, self._lm_axes)
+        old = self.landmark_scales
+        if old.shape == new.shape and np.all(np.abs(new - old) <= RESCALE_CHANGE * old):
+            return False
+        self.landmark_scales = new
+        self._landmarks.set_scales(new)
+        return True
 
     # -- static layers -----------------------------------------------------------------
 
@@ -171,8 +215,8 @@ class SceneLayers:
                 self.scene.add_line_segments(
                     "/ground_truth/trajectory",
                     polyline_segments(positions, 100_000),
-                    GT_COLOR,
-                    thickness=2.0,
+                    GT_TRAJECTORY_COLOR,
+                    thickness=1.5,
                     thickness_units="screen",
                 )
             )
@@ -181,18 +225,19 @@ class SceneLayers:
                 axes_length=0.45,
                 axes_radius=0.02,
                 origin_radius=0.05,
-                origin_color=GT_COLOR,
+                origin_color=GT_TRAJECTORY_COLOR,
             )
             self._gt_nodes.append(self._gt_pose)
         if landmarks:
             k = np.array([g.class_index for g in landmarks])
-            col = np.repeat(PALETTE[k % len(PALETTE)], 12, axis=0)
+            pale = lighten(PALETTE[k % len(PALETTE)], GT_LANDMARK_LIGHTEN)
+            col = np.repeat(pale, 12, axis=0)
             self._gt_nodes.append(
                 self.scene.add_line_segments(
                     "/ground_truth/landmarks",
                     box_edges(np.array([g.position for g in landmarks]), GT_LANDMARK_SIZE),
                     np.repeat(col[:, None, :], 2, axis=1),
-                    thickness=1.5,
+                    thickness=1.0,
                     thickness_units="screen",
                 )
             )
@@ -241,12 +286,15 @@ class SceneLayers:
         ]
         self.landmark_ids = np.array([s.id for s in states], dtype=np.int64)
         if not states:
+            self._lm_means = self._lm_axes = self.landmark_scales = np.zeros((0, 3))
             self._landmarks.set(np.zeros((0, 3)))
             return
         means = np.array([s.mean for s in states])
         wxyz, axes = ellipsoids(np.array([s.covariance for s in states]))
         col, op = landmark_style(states, self.min_observations)
-        self._landmarks.set(means, wxyz, axes, col, op)
+        self._lm_means, self._lm_axes = means, axes
+        self.landmark_scales = self.floor_axes(means, axes)
+        self._landmarks.set(means, wxyz, self.landmark_scales, col, op)
 
     def _draw_detections(self, view: FrameView) -> None:
         recs = view.associations
@@ -302,10 +350,12 @@ class SceneLayers:
         self._ghost_pose.position = T[:3, 3]
         self._ghost_pose.visible = self.flags.ghost
         states = [s for s in view.landmarks.values() if s.status is LandmarkStatus.CONFIRMED]
+        means = np.array([s.mean for s in states]).reshape(-1, 3)
         self._ghost_lms.set(
             ellipsoid_rings(
-                np.array([s.mean for s in states]).reshape(-1, 3),
+                means,
                 np.array([s.covariance for s in states]).reshape(-1, 3, 3),
+                min_half_axes=self._floor_of(means),
             ),
             GHOST_COLOR,
         )
@@ -366,8 +416,11 @@ class SceneLayers:
         rings = [box_edges(z[None], 0.4)]
         colors = [np.tile(HIGHLIGHT_COLOR, (12, 1))]
         if cand:
+            means = np.array([st.mean for _, st in cand])
             r = ellipsoid_rings(
-                np.array([st.mean for _, st in cand]), np.array([st.covariance for _, st in cand])
+                means,
+                np.array([st.covariance for _, st in cand]),
+                min_half_axes=self._floor_of(means),
             )
             rings.append(r)
             per = len(r) // len(cand)
@@ -391,10 +444,13 @@ class SceneLayers:
         """The selected landmark's outline and lines to the detections (up to ``frame``)
         that built it."""
         self.clear_selection()
+        floor = self._floor_of(state.mean[None])
         self._sel_rings.set(
-            ellipsoid_rings(state.mean[None], state.covariance[None]), HIGHLIGHT_COLOR
+            ellipsoid_rings(state.mean[None], state.covariance[None], min_half_axes=floor),
+            HIGHLIGHT_COLOR,
         )
         _, axes = ellipsoids(state.covariance[None])
+        axes = np.maximum(axes, floor[:, None])
         pts = np.array(
             [c.position_world for c in contributions if c.frame <= frame][-300:], dtype=float
         ).reshape(-1, 3)

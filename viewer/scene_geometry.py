@@ -231,15 +231,23 @@ RING = np.stack(
 )
 
 
-def ellipsoid_rings(means: np.ndarray, covs: np.ndarray, sigma: float = SIGMA) -> np.ndarray:
+def ellipsoid_rings(
+    means: np.ndarray,
+    covs: np.ndarray,
+    sigma: float = SIGMA,
+    min_half_axes: np.ndarray | None = None,
+) -> np.ndarray:
     """Outlines ``(72 N, 2, 3)`` of the ``sigma`` ellipsoids: their three principal
-    ellipses (drawn as lines: cheap to render, unlike wireframe meshes)."""
+    ellipses (drawn as lines: cheap to render, unlike wireframe meshes). ``min_half_axes``
+    ``(N,)`` raises shorter half-axes to it (the pixel floor of the solids they outline)."""
     means = np.asarray(means, dtype=float).reshape(-1, 3)
     covs = np.asarray(covs, dtype=float).reshape(-1, 3, 3)
     if not len(means):
         return np.zeros((0, 2, 3), dtype=np.float32)
     w, V = np.linalg.eigh(0.5 * (covs + np.transpose(covs, (0, 2, 1))))
     ax = np.maximum(sigma * np.sqrt(np.clip(w, 0.0, None)), MIN_AXIS)  # (N, 3)
+    if min_half_axes is not None:
+        ax = np.maximum(ax, np.asarray(min_half_axes, dtype=float).reshape(-1, 1))
     out = []
     for a, b in ((0, 1), (1, 2), (0, 2)):
         pa = V[:, :, a] * ax[:, a : a + 1]  # (N, 3)

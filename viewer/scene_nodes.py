@@ -133,6 +133,12 @@ class BatchedMeshes(_Node):
             h.batched_opacities = op
         h.visible = self.shown
 
+    def set_scales(self, scales: np.ndarray) -> None:
+        """New per-instance scales ``(N, 3)`` for the instances drawn last."""
+        if self.handle is None or self.empty:
+            return
+        self.handle.batched_scales = np.asarray(scales, dtype=np.float32)
+
 
 class LineSegments(_Node):
     """A line-segment layer whose segment count may change between updates.

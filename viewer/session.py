@@ -34,6 +34,7 @@ from .panels import landmark_existence_html, readout_html
 from .scene import DETECTION_SIZE, LayerFlags, SceneLayers
 from .scene_geometry import nearest_to_ray
 from .scene_nodes import Click
+from .session_camera import SessionCamera
 from .session_panel import NONE_OPTION, SessionPanel
 from .timeline import PlayClock, RenderWorker, next_event
 from .views import FrameView, ViewerError
@@ -52,8 +53,8 @@ READ_AFTER_FIRST_FRAME_S = 1.0
 frame is drawn (reading competes with the browser for the CPU and the server's GIL)."""
 
 
-class ClientSession(SessionPanel):
-    """One browser: GUI, scene layers, timeline, selection and the variant it shows."""
+class ClientSession(SessionCamera, SessionPanel):
+    """One browser: GUI, scene layers, timeline, selection, camera and the variant it shows."""
 
     def __init__(self, app: ViewerApp, client: Any) -> None:
         self.app = app
@@ -97,6 +98,7 @@ class ClientSession(SessionPanel):
             on_detection_click=self._on_detection_click,
             on_landmark_click=self._on_landmark_click,
         )
+        self._init_camera()
         self._build_gui()
         self._set_camera()
         self.worker = RenderWorker(
@@ -106,6 +108,7 @@ class ClientSession(SessionPanel):
             on_error=self._error,
             name=f"bpda-render-{client.client_id}",
         )
+        self._watch_camera()
         n = model.num_frames()
         start = (n - 1 if n else 0) if (model.finished or self.follow or loading) else 0
         self._start_frame = start
@@ -342,6 +345,7 @@ class ClientSession(SessionPanel):
         else:
             view = model.frame_view(frame)
             with self.client.atomic():
+                self._aim(view)
                 self.layers.draw(view)
                 self._draw_closures(view)
                 self._draw_ghost(frame)
@@ -487,6 +491,7 @@ class ClientSession(SessionPanel):
             if self._reframe and model.finished and self.variant is self.app.base_variant:
                 self._reframe = False
                 self._set_camera()
+                self.worker.invalidate()  # the camera follows with the whole map's measure
                 if self._frame() == self._start_frame and model.num_frames():
                     self._goto(model.num_frames() - 1)
                 if self._tabs_built:

@@ -1,6 +1,6 @@
 """The side panel of one browser's session (docs/viewer.md): its widgets, built in two
-steps (what the first frame needs, then the Re-run, Plots and Layers tabs), the camera's
-first view, and the slow refresh of its status, slider marks, lists, plots and re-run panel.
+steps (what the first frame needs, then the Re-run, Plots and Layers tabs), and the slow
+refresh of its status, slider marks, lists, plots and re-run panel.
 
 :class:`SessionPanel` is the GUI half of :class:`~bpda_slam.viewer.session.ClientSession`;
 the session's callbacks and jobs act on the widgets made here.
@@ -11,8 +11,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
-
-import numpy as np
 
 from .closures import closure_html, closure_option
 from .estimator_runs import BACKEND_MODES, STRATEGIES, Variant
@@ -57,6 +55,7 @@ class SessionPanel:
     _amb_options: dict[str, tuple[int, int]]
     _lc_key: tuple[Any, ...]
     _lc_options: dict[str, int]
+    _build_camera_controls: Callable[[Any], None]  # SessionCamera
 
     # -- GUI ---------------------------------------------------------------------------
 
@@ -89,6 +88,7 @@ class SessionPanel:
         self.jump = gui.add_button_group(
             "Jump", ("◀ ambiguous", "ambiguous ▶", "◀ tempered", "tempered ▶")
         )
+        self._build_camera_controls(gui)
         self.follow_box = gui.add_checkbox(
             "Follow live",
             self.follow,
@@ -184,41 +184,6 @@ class SessionPanel:
 
     def _post_value(self, fn: Callable[[str], None], value: str) -> None:
         self.worker.post(lambda: fn(value))
-
-    def _set_camera(self) -> None:
-        """Look down at the whole run: the trajectory and the landmarks of its last frame
-        (for a run still streaming, the whole ground-truth world when known)."""
-        model = self.variant.model
-        inputs = model.inputs
-        pts: list[np.ndarray] = []
-        gt = inputs.ground_truth_positions()
-        if gt is not None and len(gt):
-            pts.append(np.asarray(gt))
-        n = model.num_frames()
-        if model.finished and n:
-            view = model.frame_view(n - 1)
-            pts.append(view.trajectory_positions)
-            pts += [np.array([s.mean for s in view.landmarks.values()]).reshape(-1, 3)]
-        elif inputs.ground_truth_landmarks:
-            pts.append(np.array([g.position for g in inputs.ground_truth_landmarks]))
-        if not pts:
-            return
-        allp = np.concatenate([p.reshape(-1, 3) for p in pts])
-        allp = allp[np.isfinite(allp).all(axis=1)]
-        if not len(allp):
-            return
-        lo, hi = allp.min(axis=0), allp.max(axis=0)
-        self.layers.set_grid(lo, hi)
-        center = 0.5 * (lo + hi)
-        center[2] = 0.0
-        ext = float(max(np.max((hi - lo)[:2]), 6.0))
-        try:
-            cam = self.client.camera
-            cam.up_direction = (0.0, 0.0, 1.0)
-            cam.position = tuple(center + np.array([0.0, -0.55, 0.95]) * ext)
-            cam.look_at = tuple(center)  # after position (which moves look_at along)
-        except (AttributeError, RuntimeError, ValueError):
-            pass
 
     def _refresh_slow(self, force: bool = False) -> None:
         """Status, slider marks, the ambiguous list, plots and the re-run panel."""

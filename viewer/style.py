@@ -13,6 +13,8 @@ import numpy as np
 
 from bpda_slam.core.types import AssociationRecord, Decision, LandmarkState, LandmarkStatus
 
+from .camera import MIN_LANDMARK_PIXELS
+
 PALETTE: np.ndarray = np.array(
     [
         (31, 119, 180),
@@ -48,6 +50,10 @@ DECISION_LABELS: dict[str, str] = {
 }
 ESTIMATE_COLOR = (0, 174, 239)
 GT_COLOR = (120, 120, 120)
+GT_TRAJECTORY_COLOR = (175, 175, 175)
+"""The ground-truth trajectory: lighter than the estimate, which is what is inspected."""
+GT_LANDMARK_LIGHTEN = 0.6
+"""Ground-truth wire boxes are drawn in their class colour mixed this much with white."""
 GHOST_COLOR = (204, 102, 204)
 HIGHLIGHT_COLOR = (255, 215, 0)
 CANDIDATE_COLOR = (255, 255, 255)
@@ -68,6 +74,12 @@ GRID_MAJOR = (200, 200, 200)
 def class_color(k: int) -> tuple[int, int, int]:
     r, g, b = PALETTE[int(k) % len(PALETTE)]
     return int(r), int(g), int(b)
+
+
+def lighten(colors: np.ndarray, amount: float) -> np.ndarray:
+    """``colors`` ``(..., 3)`` uint8 mixed with white by ``amount`` (0: unchanged, 1: white)."""
+    c = np.asarray(colors, dtype=float)
+    return np.round(c + (255.0 - c) * float(amount)).astype(np.uint8)
 
 
 def decision_kind(r: AssociationRecord) -> str:
@@ -139,7 +151,7 @@ def legend_html(class_names: Sequence[str], present: Sequence[int] | None = None
     lines = "".join(
         [
             _item(_swatch(ESTIMATE_COLOR, "line"), "estimate"),
-            _item(_swatch(GT_COLOR, "line"), "ground truth"),
+            _item(_swatch(GT_TRAJECTORY_COLOR, "line"), "ground truth"),
             _item(_swatch(GHOST_COLOR, "line"), "previous run"),
             _item(_swatch(FALSE_POSITIVE_COLOR, "box"), "false positive"),
         ]
@@ -147,8 +159,9 @@ def legend_html(class_names: Sequence[str], present: Sequence[int] | None = None
     return (
         '<div style="font-size:0.78em;line-height:1.55">'
         f"<div><b>Detections</b> (cube + ray from the pose): {det}</div>"
-        "<div><b>Landmarks</b>: 3σ ellipsoids in their class colour; opaque = confident, "
-        "pale = tentative. Wire boxes: ground-truth objects.</div>"
+        "<div><b>Landmarks</b>: 3σ ellipsoids in their class colour (never drawn smaller "
+        f"than {MIN_LANDMARK_PIXELS:.0f} px across); opaque = confident, pale = tentative. "
+        "Thin pale wire boxes: ground-truth objects.</div>"
         f"<div>{classes}</div>"
         f"<div>{lines}</div>"
         "</div>"
