@@ -119,6 +119,26 @@ def pending_text(model: RunModel) -> str:
     return "n/a"
 
 
+NO_CHANGE_RELATIVE = 1e-9
+"""Differences within this fraction of the larger value are "no change" (round-off)."""
+NO_CHANGE_ABSOLUTE = 1e-9
+"""... and within this absolute floor (a metric of zero against round-off)."""
+
+
+def delta_html(previous: float, current: float, better: int) -> str:
+    """The Δ cell ``current - previous``: green when better (``better`` is +1 when higher is
+    better, -1 when lower is, 0 when neither), red when worse, and a grey "no change" when
+    the difference is round-off (:data:`NO_CHANGE_RELATIVE`, :data:`NO_CHANGE_ABSOLUTE`)."""
+    diff = current - previous
+    scale = max(abs(previous), abs(current))
+    if not abs(diff) > max(NO_CHANGE_ABSOLUTE, NO_CHANGE_RELATIVE * scale):
+        return '<span class="bpda-delta" style="color:#999">no change</span>'
+    color = "#555"
+    if better:
+        color = "#1e8449" if diff * better > 0 else "#c0392b"
+    return f'<span class="bpda-delta" style="color:{color}">{diff:+.3g}</span>'
+
+
 def metrics_table_html(current: Variant, ghost: Variant | None, base: Toggles) -> str:
     """Side-by-side metrics (DESIGN.md §5) of the shown run and the previous one, with the
     difference coloured green when better and red when worse."""
@@ -141,16 +161,12 @@ def metrics_table_html(current: Variant, ghost: Variant | None, base: Toggles) -
         if ghost is not None:
             d = ""
             if isinstance(a, int | float) and isinstance(b, int | float):
-                diff = float(b) - float(a)
-                color = "#555"
-                if better and abs(diff) > 1e-12:
-                    color = "#1e8449" if diff * better > 0 else "#c0392b"
-                d = f'<span style="color:{color}">{diff:+.3g}</span>'
+                d = delta_html(float(a), float(b), better)
             cells += f"<td>{d}</td>"
         rows.append(f"<tr>{cells}</tr>")
     note = (
         '<div style="font-size:0.75em;color:#666">Δ = this run − previous; green is better, '
-        "red worse (DESIGN.md §5 metrics of the converged result).</div>"
+        "red worse, grey no change (DESIGN.md §5 metrics of the converged result).</div>"
         if ghost is not None
         else ""
     )

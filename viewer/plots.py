@@ -71,6 +71,9 @@ def _series(*items: tuple[str, str]) -> tuple[dict[str, Any], ...]:
 
 
 SCALES = {"x": {"time": False}}
+PADDING = (12, 24, 0, 0)
+"""Pixels around a chart (top, right, bottom, left): the top y-axis label is centred on the
+chart's top edge and needs room above it (viser's default top padding is 0)."""
 
 
 class Plots:
@@ -92,7 +95,9 @@ class Plots:
             self._update(s)
 
     def _plot(self, data: tuple[np.ndarray, ...], series: Any, title: str, order: float) -> Any:
-        return self.gui.add_uplot(data, series, title=title, scales=SCALES, aspect=2.0, order=order)
+        return self.gui.add_uplot(
+            data, series, title=title, scales=SCALES, aspect=2.0, padding=PADDING, order=order
+        )
 
     def _update(self, s: FrameSeries) -> None:
         err = error_data(s)

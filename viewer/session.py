@@ -238,8 +238,9 @@ class ClientSession(SessionCamera, SessionPanel):
 
     def _pick_detection(self, label: str) -> None:
         idx = self._det_options.get(label)
-        if idx is None:
+        if idx is None:  # "(none)": nothing selected
             self.selection = None
+            self.landmark = None
             self._update_selection()
             return
         view = self.last_view
@@ -250,6 +251,9 @@ class ClientSession(SessionCamera, SessionPanel):
         key = self._amb_options.get(label)
         if key is not None:
             self._select(key)
+        elif self.selection is not None:  # "(none)": the pick is taken back
+            self.selection = None
+            self._update_selection()
 
     def _pick_closure(self, label: str) -> None:
         """Show a candidate closure picked from the list: its frame, its pairs, its scores."""
@@ -318,18 +322,16 @@ class ClientSession(SessionCamera, SessionPanel):
             self.ghost = old
         self.variant = new
         service.release(old)
-        self.selection = None
+        # The frame and the selected detection stay: a re-run has the same inputs, so
+        # (frame, detection index) names the same detection in it. Landmark ids do not.
         self.landmark = None
         self.layers.clear_selection()
-        self.assoc_html.content = EMPTY_ASSOCIATION
         self.landmark_html.content = EMPTY_LANDMARK
         self._marks_key = ()
         self._amb_key = ()
         self._lc_key = ()
         self.closure_pick = None
         self.lc_html.content = closure_html(None)
-        if not new.model.finished:
-            self._set_follow(True)
         self._refresh_slow(force=True)
         self.worker.invalidate()
 
@@ -436,9 +438,17 @@ class ClientSession(SessionCamera, SessionPanel):
                 if label in self._det_options:
                     self.det_list.value = label
                 return
-        if self.selection is not None:
-            self.selection = None
-            self.assoc_html.content = EMPTY_ASSOCIATION
+        if self.selection is not None and self.selection[0] == view.frame and not view.computed:
+            self.layers.clear_selection()
+            self.assoc_html.content = (
+                f'<div id="bpda-assoc" style="font-size:0.85em">Frame {view.frame} · detection '
+                f"#{self.selection[1]}: this run has not reached frame {view.frame} yet "
+                f"(showing frame {view.shown}).</div>"
+            )
+            return
+        self.selection = None
+        self.assoc_html.content = EMPTY_ASSOCIATION
+        self.det_list.value = NONE_OPTION
         if self.landmark is not None:
             st = view.landmarks.get(self.landmark)
             if st is not None:
@@ -454,13 +464,14 @@ class ClientSession(SessionCamera, SessionPanel):
                         self.variant.model, self.landmark, view.shown
                     ),
                 )
-                self.assoc_html.content = EMPTY_ASSOCIATION
                 return
             self.landmark_html.content = (
                 f'<div id="bpda-landmark" style="font-size:0.85em">Landmark L{self.landmark} '
                 f"does not exist at frame {view.shown}."
                 f"{landmark_existence_html(self.variant.model, self.landmark, view.shown)}</div>"
             )
+        else:
+            self.landmark_html.content = EMPTY_LANDMARK
         self.layers.clear_selection()
 
     # -- periodic (worker thread) -------------------------------------------------------
@@ -503,9 +514,16 @@ class ClientSession(SessionCamera, SessionPanel):
                 head = model.num_frames() - 1
                 if head != self._frame():
                     self._goto(head)
+            elif self._waiting_for_frame(model):
+                self.worker.invalidate()
             done = model.finished
             if done or time.monotonic() - self._last_slow >= SLOW_REFRESH_S:
                 self._refresh_slow()
+
+    def _waiting_for_frame(self, model: Any) -> bool:
+        """The frame shown was not computed when drawn and the run has grown since."""
+        v = self.last_view
+        return v is not None and not v.computed and model.num_frames() - 1 > v.shown
 
     # -- lifetime -----------------------------------------------------------------------
 

@@ -31,6 +31,14 @@ software-rendered browser; the scene comes first)."""
 NONE_OPTION = "(none)"
 MAX_LIST = 400
 """At most this many entries in the list of ambiguous decisions."""
+PANEL_CSS = "<style>.mantine-Slider-markLabel{margin-top:0.32rem}</style>"
+"""The slider's mark labels sit close under the track, where the thumb covers the one it
+stands on (the last frame, where a log opens): moved down below the thumb."""
+
+
+def status_with_css(v: Variant, base: Variant) -> str:
+    """The status line, carrying :data:`PANEL_CSS` (the status element is always shown)."""
+    return PANEL_CSS + status_html(v, base)
 
 
 class SessionPanel:
@@ -71,7 +79,7 @@ class SessionPanel:
             pass
         model = self.variant.model
         total = max(model.total_frames, 1)
-        self.status_html = gui.add_html(status_html(self.variant, self.app.base_variant))
+        self.status_html = gui.add_html(status_with_css(self.variant, self.app.base_variant))
         self.slider = gui.add_slider(
             "Frame",
             min=0,
@@ -191,7 +199,7 @@ class SessionPanel:
             return
         self._last_slow = time.monotonic()
         model = self.variant.model
-        self.status_html.content = status_html(self.variant, self.app.base_variant)
+        self.status_html.content = status_with_css(self.variant, self.app.base_variant)
         total = max(model.total_frames, 1)
         if int(self.slider.max) != total - 1:
             self.slider.max = total - 1
