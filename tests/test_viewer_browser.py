@@ -6,7 +6,8 @@ scene and read the inspector's table, flip the tempering toggle and see the re-r
 and scrub two pages on one server independently. Screenshots go to
 ``test-artifacts/viewer-*.png`` and the measured times to ``test-artifacts/viewer-timings.json``.
 
-Run as a script (``python tests/test_viewer_browser.py``) to regenerate ``docs/viewer.png``.
+Run as a script (``python tests/test_viewer_browser.py``) to regenerate the screenshots of
+docs/viewer.md (``docs/viewer-first-view.png`` and ``docs/viewer.png``, also the README's).
 """
 
 from __future__ import annotations
@@ -261,52 +262,70 @@ def test_two_pages_scrub_independently(browser: Any, server: Any) -> None:
 # ----------------------------------------------------------------------------- docs
 
 
-def make_docs_screenshot(out: Path = ROOT / "docs" / "viewer.png") -> Path:
-    """Regenerate the README's screenshot: sim:office, an ambiguous decision inspected."""
+def _docs_page(b: Any, handle: Any) -> tuple[Any, Any]:
+    """A 1600x1000 page on ``handle``'s viewer, everything built and drawn."""
+    page = b.new_page(viewport={"width": 1600, "height": 1000})
+    before = set(handle.app.sessions)
+    page.goto(handle.url)
+    page.wait_for_selector("#bpda-readout:has-text('frame')", timeout=60_000)
+    close = page.locator(".mantine-Notification-closeButton")
+    if close.count():
+        close.first.click()
+    s = session_of(handle, before)
+    assert s.ready.wait(60)
+    return page, s
+
+
+def make_docs_screenshots(docs: Path = ROOT / "docs") -> list[Path]:
+    """Regenerate the screenshots of docs/viewer.md: ``viewer-first-view.png``, the first
+    view of ``sim:office`` at the default camera, and ``viewer.png`` (also the README's),
+    an ambiguous decision inspected on a noisier office."""
     import tempfile
 
     from playwright.sync_api import sync_playwright
 
     from bpda_slam.viewer.app import serve_log
 
-    with tempfile.TemporaryDirectory() as tmp:
-        log = write_log("sim:office?frames=400&detection_noise=1.5", Path(tmp) / "office.mcap")
+    first, inspected = docs / "viewer-first-view.png", docs / "viewer.png"
+    with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+        log = write_log("sim:office", Path(tmp) / "office.mcap")
         handle = serve_log(log, port=0, block=False, announce=False, prewarm=False)
         try:
-            with sync_playwright() as p:
-                b = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
-                page = b.new_page(viewport={"width": 1600, "height": 1000})
-                before: set[int] = set()
-                page.goto(handle.url)
-                page.wait_for_selector("#bpda-readout:has-text('frame')", timeout=60_000)
-                close = page.locator(".mantine-Notification-closeButton")
-                if close.count():
-                    close.first.click()
-                s = session_of(handle, before)
-                handle.model.wait_indexed(60)
-                best = handle.model.index.ambiguous_sorted("entropy")
-                rec = next((r for r in best if len(r.candidates) >= 3), best[0])
-                s.worker.post(lambda: s._select((rec.frame, rec.index)))
-                assert s.worker.idle(30)
-                z = np.asarray(rec.position_world)
-                pose = handle.model.frame_view(rec.frame).T_world_body[:3, 3]
-                mid = 0.5 * (z + pose)
-                dist = max(float(np.linalg.norm(z - pose)), 3.0)
-                away = (mid - pose) / max(float(np.linalg.norm(mid - pose)), 1e-6)
-                s.client.camera.position = tuple(
-                    mid - 0.9 * dist * away + np.array([0.0, 0.0, 0.9 * dist])
-                )
-                s.client.camera.look_at = tuple(mid)
-                time.sleep(8.0)
-                page.screenshot(path=str(out))
-                b.close()
+            page, _ = _docs_page(b, handle)
+            time.sleep(10.0)  # the software renderer draws the frame and the ground truth
+            page.screenshot(path=str(first))
+            page.close()
         finally:
             handle.stop()
-    return out
+        log = write_log("sim:office?frames=400&detection_noise=1.5", Path(tmp) / "noisy.mcap")
+        handle = serve_log(log, port=0, block=False, announce=False, prewarm=False)
+        try:
+            page, s = _docs_page(b, handle)
+            handle.model.wait_indexed(60)
+            best = handle.model.index.ambiguous_sorted("entropy")
+            rec = next((r for r in best if len(r.candidates) >= 3), best[0])
+            s.worker.post(lambda: s._select((rec.frame, rec.index)))
+            assert s.worker.idle(30)
+            z = np.asarray(rec.position_world)
+            pose = handle.model.frame_view(rec.frame).T_world_body[:3, 3]
+            mid = 0.5 * (z + pose)
+            dist = max(float(np.linalg.norm(z - pose)), 3.0)
+            away = (mid - pose) / max(float(np.linalg.norm(mid - pose)), 1e-6)
+            s.client.camera.position = tuple(
+                mid - 0.9 * dist * away + np.array([0.0, 0.0, 0.9 * dist])
+            )
+            s.client.camera.look_at = tuple(mid)
+            time.sleep(8.0)
+            page.screenshot(path=str(inspected))
+        finally:
+            handle.stop()
+        b.close()
+    return [first, inspected]
 
 
 if __name__ == "__main__":
-    print(make_docs_screenshot())
+    print(*make_docs_screenshots(), sep="\n")
 
 
 def test_bench_viewer_measures_a_log(small_log: Path, tmp_path: Path) -> None:

@@ -142,7 +142,8 @@ def test_the_director_tells_its_own_moves_from_the_users() -> None:
     d.command(a)
     b = CameraPose(np.array([6.0, -5.0, 20.0]), np.array([6.0, 5.0, 0.0]))
     d.command(b)
-    assert applied == [a, b] and d.mode is CameraMode.FOLLOW
+    assert [p.position.tolist() for p in applied] == [a.position.tolist(), b.position.tolist()]
+    assert d.mode is CameraMode.FOLLOW
     # the echoes, and the state between applying b's position and its look-at
     assert not d.report(a) and not d.report(b)
     assert not d.report(CameraPose(b.position, a.look_at))
@@ -153,6 +154,21 @@ def test_the_director_tells_its_own_moves_from_the_users() -> None:
     assert d.mode is CameraMode.USER
     d.command(a, CameraMode.MAP)
     assert d.mode is CameraMode.MAP
+
+    # a browser lagging far behind a long playback still echoes the viewer's own states
+    def moved(k: int) -> CameraPose:
+        dx = np.array([0.1 * k, 0.0, 0.0])
+        return CameraPose(b.position + dx, b.look_at + dx)
+
+    d.command(b, CameraMode.FOLLOW)
+    for k in range(600):
+        d.command(moved(k))
+    assert not d.report(moved(10))
+    assert d.mode is CameraMode.FOLLOW
+    small = CameraDirector(applied.append, history=30)
+    for k in range(20):
+        small.command(moved(k))
+    assert small.report(moved(0))  # forgotten: 60 states since
 
 
 # ----------------------------------------------------------------------------- a server

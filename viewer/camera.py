@@ -8,9 +8,9 @@ comes from the data set: the sensor's range when it declares one (what the robot
 else a multiple of the map's landmark spacing; never more than half the map's extent. So the
 same rule frames a 10 m office and a 300 m park.
 
-:class:`CameraDirector` tells the viewer's own camera moves from the user's: every state it
-commanded (including the intermediate ones a browser passes through while applying a
-position and a look-at) is remembered, and a camera report from the browser that matches
+:class:`CameraDirector` tells the viewer's own camera moves from the user's: the states it
+commanded lately (with the intermediate ones a browser passes through while applying a
+position and a look-at) are remembered, and a camera report from the browser that matches
 none of them is the user's.
 
 :func:`pixel_floor` keeps every ellipsoid at least :data:`MIN_LANDMARK_PIXELS` across on the
@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import enum
 import threading
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -173,42 +172,60 @@ class CameraDirector:
     """The camera of one browser: the viewer's moves (:meth:`command`) and the user's
     (:meth:`report`, from the browser's camera messages); see the module docstring.
 
-    ``apply(pose)`` moves the real camera (the session sets ``client.camera``)."""
+    ``apply(pose)`` moves the real camera (the session sets ``client.camera``). The last
+    ``history`` states commanded are remembered: a browser that lags behind (software
+    WebGL, a busy machine) still reports states among them while the viewer plays."""
 
-    def __init__(self, apply: Callable[[CameraPose], None], history: int = 24) -> None:
+    def __init__(self, apply: Callable[[CameraPose], None], history: int = 3000) -> None:
         self._apply = apply
         self._lock = threading.Lock()
-        self._ours: deque[CameraPose] = deque(maxlen=history)
+        self._positions = np.full((history, 3), np.nan)
+        self._looks = np.full((history, 3), np.nan)
+        self._next = 0
         self.mode = CameraMode.FOLLOW
         self.last: CameraPose | None = None
         """The last pose the viewer commanded."""
 
+    def _keep(self, position: np.ndarray, look_at: np.ndarray) -> None:
+        i = self._next % len(self._positions)
+        self._positions[i] = position
+        self._looks[i] = look_at
+        self._next += 1
+
     def remember(self, pose: CameraPose) -> None:
         """Count ``pose`` as the viewer's own (the browser's camera before any command)."""
         with self._lock:
-            self._ours.append(_copy(pose))
+            self._keep(pose.position, pose.look_at)
 
     def command(self, pose: CameraPose, mode: CameraMode | None = None) -> None:
         """Move the camera to ``pose`` (and switch to ``mode``), remembering the states the
         browser passes through: the new position with the old look-at, the old look-at
         shifted with the position, then ``pose``."""
+        pose = _copy(pose)
         with self._lock:
             if mode is not None:
                 self.mode = mode
             prev = self.last
             if prev is not None:
-                shift = pose.position - prev.position
-                self._ours.append(CameraPose(pose.position.copy(), prev.look_at.copy()))
-                self._ours.append(CameraPose(pose.position.copy(), prev.look_at + shift))
-            self._ours.append(_copy(pose))
-            self.last = _copy(pose)
+                self._keep(pose.position, prev.look_at)
+                self._keep(pose.position, prev.look_at + (pose.position - prev.position))
+            self._keep(pose.position, pose.look_at)
+            self.last = pose
         self._apply(pose)
 
     def report(self, pose: CameraPose) -> bool:
         """A camera state the browser reported; True (and mode :attr:`CameraMode.USER`) when
         it is none the viewer commanded: the user moved the camera."""
+        p = np.asarray(pose.position, dtype=float)
+        q = np.asarray(pose.look_at, dtype=float)
         with self._lock:
-            if any(_close(pose, p) for p in self._ours):
+            tol = MATCH_TOLERANCE * np.maximum(
+                np.linalg.norm(self._looks - self._positions, axis=1), 1e-6
+            )
+            near = (np.linalg.norm(self._positions - p, axis=1) <= tol) & (
+                np.linalg.norm(self._looks - q, axis=1) <= tol
+            )
+            if near.any():
                 return False
             self.mode = CameraMode.USER
             return True
@@ -217,14 +234,4 @@ class CameraDirector:
 def _copy(p: CameraPose) -> CameraPose:
     return CameraPose(
         np.array(p.position, dtype=float).copy(), np.array(p.look_at, dtype=float).copy()
-    )
-
-
-def _close(a: CameraPose, b: CameraPose) -> bool:
-    """Whether two placements agree within :data:`MATCH_TOLERANCE` of the viewing distance."""
-    dist = max(float(np.linalg.norm(b.look_at - b.position)), 1e-6)
-    tol = MATCH_TOLERANCE * dist
-    return bool(
-        np.linalg.norm(np.asarray(a.position) - b.position) <= tol
-        and np.linalg.norm(np.asarray(a.look_at) - b.look_at) <= tol
     )

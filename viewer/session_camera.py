@@ -32,6 +32,9 @@ FOLLOW_KEY = "F"
 """Keyboard key: the camera follows the robot again."""
 MAP_KEY = "M"
 """Keyboard key: the camera shows the whole map."""
+ENOUGH_LANDMARKS = 10
+"""Without a sensor range, a live run's neighbourhood is measured again at every frame until
+its map has this many landmarks (their spacing then stands for the map's)."""
 FOLLOW_LABEL = "follow robot"
 MAP_LABEL = "whole map"
 
@@ -48,7 +51,7 @@ class SessionCamera:
     def _init_camera(self) -> None:
         """The director (the camera starts following the robot); the browser's camera at
         connection counts as the viewer's own."""
-        self.director = CameraDirector(self._apply_camera, history=192)
+        self.director = CameraDirector(self._apply_camera)
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None
         self._radius: float | None = None
         self._rescale_lock = threading.Lock()
@@ -183,14 +186,17 @@ class SessionCamera:
         camera its pixel floor is measured from."""
         fov, aspect, focal = self._lens()
         if self.director.mode is CameraMode.FOLLOW:
-            if self._radius is None:
+            radius = self._radius
+            if radius is None:  # the map is not measured yet (a live run): from this frame
                 sensor = getattr(self.variant.model.inputs, "sensor", None)
                 lms = np.array([s.mean for s in view.landmarks.values()]).reshape(-1, 3)
                 ext = np.ptp(np.vstack([view.trajectory_positions.reshape(-1, 3), lms]), axis=0)
-                self._radius = neighbourhood_radius(
+                radius = neighbourhood_radius(
                     None if sensor is None else float(sensor.max_range), lms, float(ext[:2].max())
                 )
-            self.director.command(follow_pose(view.T_world_body, self._radius, fov, aspect))
+                if sensor is not None or len(lms) >= ENOUGH_LANDMARKS:
+                    self._radius = radius  # else measured again as the map grows
+            self.director.command(follow_pose(view.T_world_body, radius, fov, aspect))
         self.layers.set_camera(self._current_pose(), focal)
 
     def _rescale(self) -> None:
