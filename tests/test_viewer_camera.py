@@ -149,8 +149,11 @@ def test_the_director_tells_its_own_moves_from_the_users() -> None:
     assert not d.report(CameraPose(b.position, a.look_at))
     assert not d.report(CameraPose(b.position + 1e-4, b.look_at))
     assert d.mode is CameraMode.FOLLOW
-    # the user orbits: a state the viewer never commanded
-    assert d.report(CameraPose(np.array([20.0, 5.0, 15.0]), b.look_at))
+    # the user orbits or zooms around the look-at: still the viewer's to move along
+    assert not d.report(CameraPose(np.array([20.0, 5.0, 15.0]), b.look_at))
+    assert d.mode is CameraMode.FOLLOW
+    # the user pans away: a look-at the viewer never commanded
+    assert d.report(CameraPose(np.array([20.0, 5.0, 15.0]), b.look_at + np.array([3.0, 0, 0])))
     assert d.mode is CameraMode.USER
     d.command(a, CameraMode.MAP)
     assert d.mode is CameraMode.MAP
@@ -211,6 +214,16 @@ def _user_camera(
     c.send("ViewerCameraMessage", **{**CAMERA, "position": position, "look_at": look_at})
 
 
+def test_the_follow_view_keeps_the_users_orbit_and_zoom() -> None:
+    T = _pose(3.0, 4.0, 0.3)
+    framed = follow_pose(T, 8.0, 1.0, 1.5)
+    np.testing.assert_allclose(framed.look_at, [3.0, 4.0, 0.0])
+    offset = np.array([5.0, 1.0, 7.0])
+    kept = follow_pose(_pose(10.0, -2.0, 2.0), 8.0, 1.0, 1.5, offset)
+    np.testing.assert_allclose(kept.look_at, [10.0, -2.0, 0.0])
+    np.testing.assert_allclose(kept.position - kept.look_at, offset)
+
+
 def test_the_camera_follows_the_robot_until_the_user_moves_it(viewer: ViewerHandle) -> None:
     with ProtocolClient(viewer.port) as c:
         s = _session(viewer)
@@ -236,7 +249,18 @@ def test_the_camera_follows_the_robot_until_the_user_moves_it(viewer: ViewerHand
         depth = (means - cam.position) @ ((cam.look_at - cam.position) / dist)
         px = 2 * s.layers.landmark_scales.min(axis=1) * f / depth
         assert len(px) and px.min() >= MIN_LANDMARK_PIXELS - 1e-6
-        # the user orbits away: scrubbing leaves the camera where the user put it
+        # the user orbits and zooms around the robot: following keeps their angle and distance
+        orbit = np.array([12.0, 3.0, 9.0])
+        _user_camera(c, tuple(cam.look_at + orbit), tuple(cam.look_at))
+        c.wait_for(lambda: np.allclose(_camera(s).position, cam.look_at + orbit))
+        c.set_value(slider, 20)
+        c.html_containing("<b>frame 20</b>")
+        assert s.worker.idle(10)
+        assert s.director.mode is CameraMode.FOLLOW
+        robot = model.frame_view(20).T_world_body[:3, 3]
+        np.testing.assert_allclose(_camera(s).look_at[:2], robot[:2])
+        np.testing.assert_allclose(_camera(s).position - _camera(s).look_at, orbit)
+        # the user pans away: scrubbing leaves the camera where the user put it
         mine = ((40.0, -30.0, 25.0), (1.0, 2.0, 0.0))
         _user_camera(c, *mine)
         c.wait_for(lambda: s.director.mode is CameraMode.USER)

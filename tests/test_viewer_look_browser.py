@@ -245,47 +245,65 @@ def test_error_plot_top_label_is_not_cut(browser: Any, office: Any) -> None:
     page.close()
 
 
-def test_the_camera_follows_until_dragged_and_the_keys(browser: Any, office: Any) -> None:
-    from bpda_slam.viewer.camera import CameraMode
+def _wait(predicate: Any, timeout: float = 10.0) -> bool:
+    end = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < end:
+        time.sleep(0.1)
+    return bool(predicate())
 
-    page, s = _open(browser, office)
-    thumb = page.get_by_role("slider").first
-    thumb.focus()
-    for _ in range(5):
-        thumb.press("PageDown")  # a real browser echoes every camera move the viewer makes
-    time.sleep(3.0)
-    assert s.worker.idle(30)
-    assert s.director.mode is CameraMode.FOLLOW, "the viewer's own moves taken for the user's"
-    frame = s.last_view.shown
-    robot = s.variant.model.frame_view(frame).T_world_body[:3, 3]
-    look = np.asarray(s.client.camera.look_at)
-    assert np.linalg.norm((look - robot)[:2]) < 0.05 * s._radius
-    page.keyboard.press("m")  # the whole map
-    end = time.monotonic() + 10
-    while s.director.mode is not CameraMode.MAP and time.monotonic() < end:
-        time.sleep(0.1)
-    assert s.director.mode is CameraMode.MAP
-    page.keyboard.press("f")
-    end = time.monotonic() + 10
-    while s.director.mode is not CameraMode.FOLLOW and time.monotonic() < end:
-        time.sleep(0.1)
-    assert s.director.mode is CameraMode.FOLLOW
+
+def _drag(page: Any, button: str, dx: float, dy: float) -> None:
     box = page.locator("canvas").first.bounding_box()
     cx, cy = box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"]
     page.mouse.move(cx, cy)
-    page.mouse.down()
-    page.mouse.move(cx + 150, cy + 40, steps=10)  # orbit
-    page.mouse.up()
-    end = time.monotonic() + 10
-    while s.director.mode is not CameraMode.USER and time.monotonic() < end:
-        time.sleep(0.1)
-    assert s.director.mode is CameraMode.USER
-    commanded = s.director.last
+    page.mouse.down(button=button)
+    page.mouse.move(cx + dx, cy + dy, steps=10)
+    page.mouse.up(button=button)
+
+
+def test_the_camera_follows_until_dragged_away_and_the_keys(browser: Any, office: Any) -> None:
+    """In a real browser: the viewer's own moves (and viser's arrow keys, which rotate the
+    camera as they scrub the slider) keep following; an orbit keeps following; a pan stops
+    it, and then scrubbing leaves the camera alone; M and F."""
+    from bpda_slam.viewer.camera import CameraMode
+
+    page, s = _open(browser, office)
+
+    def on_robot() -> bool:
+        robot = s.variant.model.frame_view(s.last_view.shown).T_world_body[:3, 3]
+        look = np.asarray(s.client.camera.look_at)
+        return bool(np.linalg.norm((look - robot)[:2]) < 0.05 * s._radius)
+
+    thumb = page.get_by_role("slider").first
     thumb.focus()
-    thumb.press("PageUp")
+    for _ in range(8):
+        thumb.press("ArrowLeft")
+    assert _wait(lambda: s.last_view.shown == office.model.num_frames() - 9, 30)
     time.sleep(2.0)
     assert s.worker.idle(30)
-    assert s.last_view.shown != frame
+    assert s.director.mode is CameraMode.FOLLOW, "the viewer's own moves taken for the user's"
+    assert on_robot()
+    page.keyboard.press("m")  # the whole map
+    assert _wait(lambda: s.director.mode is CameraMode.MAP)
+    page.keyboard.press("f")
+    assert _wait(lambda: s.director.mode is CameraMode.FOLLOW)
+    _drag(page, "left", 150, 40)  # orbit around the robot
+    time.sleep(2.0)
+    assert s.director.mode is CameraMode.FOLLOW
+    thumb.focus()
+    thumb.press("ArrowLeft")
+    assert _wait(lambda: s.last_view.shown == office.model.num_frames() - 10, 30)
+    assert s.worker.idle(30)
+    assert _wait(on_robot) and s.director.mode is CameraMode.FOLLOW
+    _drag(page, "right", 200, 60)  # pan away
+    assert _wait(lambda: s.director.mode is CameraMode.USER)
+    time.sleep(1.0)
+    commanded = s.director.last
+    thumb.focus()
+    thumb.press("ArrowLeft")
+    assert _wait(lambda: s.last_view.shown == office.model.num_frames() - 11, 30)
+    time.sleep(1.0)
+    assert s.worker.idle(30)
     assert s.director.last is commanded  # the viewer left the user's camera alone
     assert s.director.mode is CameraMode.USER
     assert not s.errors

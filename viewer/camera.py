@@ -1,17 +1,20 @@
 """Where one browser's camera looks (docs/viewer.md "Camera"), and how large a landmark is
 drawn at least so that it stays visible from there.
 
-Three modes (:class:`CameraMode`): **follow** frames the robot's neighbourhood and moves with
-the shown frame; **map** fits the whole map; **user** is wherever the user put the camera
-(the viewer then leaves it alone). The neighbourhood is a disc around the robot whose radius
-comes from the data set: the sensor's range when it declares one (what the robot can see),
-else a multiple of the map's landmark spacing; never more than half the map's extent. So the
-same rule frames a 10 m office and a 300 m park.
+Three modes (:class:`CameraMode`): **follow** looks at the robot and moves with the shown
+frame; **map** fits the whole map; **user** is wherever the user put the camera (the viewer
+then leaves it alone). Following starts by framing the robot's neighbourhood, a disc around
+it whose radius comes from the data set: the sensor's range when it declares one (what the
+robot can see), else a multiple of the map's landmark spacing; never more than half the
+map's extent. So the same rule frames a 10 m office and a 300 m park. Then it keeps the
+camera's offset from the robot, so an orbit or a zoom by the user (or viser's arrow keys,
+which rotate the camera while they scrub the slider) is kept as the robot moves.
 
-:class:`CameraDirector` tells the viewer's own camera moves from the user's: the states it
-commanded lately (with the intermediate ones a browser passes through while applying a
-position and a look-at) are remembered, and a camera report from the browser that matches
-none of them is the user's.
+:class:`CameraDirector` tells the viewer's own camera moves from the user's: the look-at
+points it commanded lately (with the intermediate ones a browser passes through while
+applying a position and a look-at) are remembered, and a camera report from the browser
+whose look-at is none of them is the user's: the user moved the camera away from the
+robot (a pan, WASD), and following stops.
 
 :func:`pixel_floor` keeps every ellipsoid at least :data:`MIN_LANDMARK_PIXELS` across on the
 screen: a half-axis shorter than that at the landmark's depth is drawn at the floor.
@@ -38,8 +41,8 @@ MIN_RADIUS = 1.0
 MARGIN = 1.1
 """The framed disc or map is this much larger than the view's narrowest side needs."""
 MATCH_TOLERANCE = 0.01
-"""A browser's camera report within this fraction of the viewing distance of a state the
-viewer commanded is the viewer's own move, not the user's."""
+"""A browser's look-at within this fraction of the viewing distance of one the viewer
+commanded is the viewer's own, not the user's."""
 
 
 class CameraMode(enum.Enum):
@@ -114,14 +117,20 @@ def _disc(center: np.ndarray, radius: float, n: int = 48) -> np.ndarray:
 
 
 def follow_pose(
-    T_world_body: np.ndarray, radius: float, fov: float, aspect: float = 1.0
+    T_world_body: np.ndarray,
+    radius: float,
+    fov: float,
+    aspect: float = 1.0,
+    offset: np.ndarray | None = None,
 ) -> CameraPose:
-    """The camera that frames the disc of ``radius`` around the robot at ``T_world_body``
-    (4x4), looking at the robot from :data:`VIEW_DIRECTION` (north stays up: scrubbing
-    moves the view, it does not turn it)."""
+    """The camera that looks at the robot at ``T_world_body`` (4x4) from ``offset`` (camera
+    minus look-at), or, without one, frames the disc of ``radius`` around it from
+    :data:`VIEW_DIRECTION` (north stays up: scrubbing moves the view, it does not turn it)."""
     T = np.asarray(T_world_body, dtype=float)
     look = T[:3, 3].copy()
     look[2] = 0.0
+    if offset is not None and np.all(np.isfinite(offset)) and np.linalg.norm(offset) > 1e-6:
+        return CameraPose(look + np.asarray(offset, dtype=float), look)
     d = _distance_to_hold(look, _disc(T[:3, 3], radius), fov, aspect)
     return CameraPose(look + d * VIEW_DIRECTION, look)
 
@@ -215,17 +224,14 @@ class CameraDirector:
 
     def report(self, pose: CameraPose) -> bool:
         """A camera state the browser reported; True (and mode :attr:`CameraMode.USER`) when
-        it is none the viewer commanded: the user moved the camera."""
-        p = np.asarray(pose.position, dtype=float)
+        its look-at is none the viewer commanded: the user moved the camera away. (An orbit
+        or a zoom keeps the look-at: following goes on from the user's angle and distance.)"""
         q = np.asarray(pose.look_at, dtype=float)
         with self._lock:
             tol = MATCH_TOLERANCE * np.maximum(
                 np.linalg.norm(self._looks - self._positions, axis=1), 1e-6
             )
-            near = (np.linalg.norm(self._positions - p, axis=1) <= tol) & (
-                np.linalg.norm(self._looks - q, axis=1) <= tol
-            )
-            if near.any():
+            if (np.linalg.norm(self._looks - q, axis=1) <= tol).any():
                 return False
             self.mode = CameraMode.USER
             return True

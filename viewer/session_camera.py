@@ -1,7 +1,8 @@
-"""The camera half of a browser's session (docs/viewer.md "Camera"): it follows the robot's
-neighbourhood as the shown frame changes, fits the whole map on request (the **Camera**
-buttons, keys F and M), stops following once the user moves the camera, and keeps the
-landmarks' pixel floor (:func:`~bpda_slam.viewer.camera.pixel_floor`) in step with the view.
+"""The camera half of a browser's session (docs/viewer.md "Camera"): it frames the robot's
+neighbourhood and follows the robot as the shown frame changes (keeping the user's orbit and
+zoom), fits the whole map on request (the **Camera** buttons, keys F and M), stops following
+once the user moves the camera away, and keeps the landmarks' pixel floor
+(:func:`~bpda_slam.viewer.camera.pixel_floor`) in step with the view.
 
 :class:`SessionCamera` is mixed into :class:`~bpda_slam.viewer.session.ClientSession`; its
 jobs run in the session's render worker, its callbacks in viser's threads.
@@ -54,6 +55,8 @@ class SessionCamera:
         self.director = CameraDirector(self._apply_camera)
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None
         self._radius: float | None = None
+        self._frame_next = True
+        """The next follow frames the neighbourhood afresh (else it keeps the offset)."""
         self._rescale_lock = threading.Lock()
         self._rescale_due = False
         pose = self._current_pose()
@@ -88,11 +91,11 @@ class SessionCamera:
     # -- callbacks (viser's threads) ---------------------------------------------------
 
     def _on_camera(self, cam: Any) -> None:
-        """A camera report from the browser: the user's move stops following, and any move
-        of the user's redraws the landmarks' pixel floor (one job at a time)."""
+        """A camera report from the browser: a move away from the robot stops following,
+        and the landmarks' pixel floor is redrawn for the view (one job at a time, and only
+        when it changes)."""
         pose = CameraPose(np.array(cam.position, dtype=float), np.array(cam.look_at, dtype=float))
-        if not self.director.report(pose):
-            return
+        self.director.report(pose)
         with self._rescale_lock:
             if self._rescale_due or self._closed:
                 return
@@ -179,11 +182,13 @@ class SessionCamera:
     def _follow_robot(self) -> None:
         """Follow the robot again: the next draw frames its neighbourhood."""
         self.director.mode = CameraMode.FOLLOW
+        self._frame_next = True
         self.worker.invalidate()
 
     def _aim(self, view: FrameView) -> None:
-        """Before drawing ``view``: follow its pose (mode follow), and give the scene the
-        camera its pixel floor is measured from."""
+        """Before drawing ``view``: look at its pose (mode follow: the neighbourhood framed
+        afresh, or from the camera's current offset), and give the scene the camera its
+        pixel floor is measured from."""
         fov, aspect, focal = self._lens()
         if self.director.mode is CameraMode.FOLLOW:
             radius = self._radius
@@ -196,11 +201,17 @@ class SessionCamera:
                 )
                 if sensor is not None or len(lms) >= ENOUGH_LANDMARKS:
                     self._radius = radius  # else measured again as the map grows
-            self.director.command(follow_pose(view.T_world_body, radius, fov, aspect))
+            offset = None
+            cur = self._current_pose()
+            if not self._frame_next and cur is not None:
+                offset = cur.position - cur.look_at  # the user's orbit and zoom, if any
+            self.director.command(follow_pose(view.T_world_body, radius, fov, aspect, offset))
+            self._frame_next = False
         self.layers.set_camera(self._current_pose(), focal)
 
     def _rescale(self) -> None:
-        """The user moved the camera: redraw the landmarks' pixel floor from there."""
+        """The camera moved: redraw the landmarks' pixel floor from there (when it moved
+        them by more than :data:`~bpda_slam.viewer.scene.RESCALE_CHANGE`)."""
         with self._rescale_lock:
             self._rescale_due = False
         _, _, focal = self._lens()
