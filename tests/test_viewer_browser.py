@@ -168,10 +168,12 @@ def test_open_log_first_frame_and_scrub(browser: Any, small_log: Path) -> None:
         assert shown_frame(page) == 59  # a finished log opens on its last frame
         assert first < 20  # acceptance target 5 s, measured in docs/viewer.md
         page.wait_for_function("() => document.querySelector('canvas') !== null", timeout=10_000)
+        # A blank canvas has no ink; this small world's first view (the robot's
+        # neighbourhood, the ground truth drawn pale) covers about 0.7% of the canvas.
         end = time.monotonic() + 15  # a software-rendered canvas may lag the panel
-        while (ink := canvas_ink(page)) <= 0.01 and time.monotonic() < end:
+        while (ink := canvas_ink(page)) <= 0.002 and time.monotonic() < end:
             time.sleep(0.3)
-        assert ink > 0.01, f"the scene is not drawn (ink {ink:.4f})"
+        assert ink > 0.002, f"the scene is not drawn (ink {ink:.4f})"
         page.screenshot(path=str(ARTIFACTS / "viewer-open.png"))
         scrub_to(page, 7)
         assert page.get_by_role("slider").first.get_attribute("aria-valuenow") == "7"
