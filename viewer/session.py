@@ -34,6 +34,7 @@ from .panels import landmark_existence_html, readout_html
 from .scene import DETECTION_SIZE, LayerFlags, SceneLayers
 from .scene_geometry import nearest_to_ray
 from .scene_nodes import Click
+from .session_camera import SessionCamera
 from .session_panel import NONE_OPTION, SessionPanel
 from .timeline import PlayClock, RenderWorker, next_event
 from .views import FrameView, ViewerError
@@ -52,8 +53,8 @@ READ_AFTER_FIRST_FRAME_S = 1.0
 frame is drawn (reading competes with the browser for the CPU and the server's GIL)."""
 
 
-class ClientSession(SessionPanel):
-    """One browser: GUI, scene layers, timeline, selection and the variant it shows."""
+class ClientSession(SessionCamera, SessionPanel):
+    """One browser: GUI, scene layers, timeline, selection, camera and the variant it shows."""
 
     def __init__(self, app: ViewerApp, client: Any) -> None:
         self.app = app
@@ -97,6 +98,7 @@ class ClientSession(SessionPanel):
             on_detection_click=self._on_detection_click,
             on_landmark_click=self._on_landmark_click,
         )
+        self._init_camera()
         self._build_gui()
         self._set_camera()
         self.worker = RenderWorker(
@@ -106,6 +108,7 @@ class ClientSession(SessionPanel):
             on_error=self._error,
             name=f"bpda-render-{client.client_id}",
         )
+        self._watch_camera()
         n = model.num_frames()
         start = (n - 1 if n else 0) if (model.finished or self.follow or loading) else 0
         self._start_frame = start
@@ -235,8 +238,9 @@ class ClientSession(SessionPanel):
 
     def _pick_detection(self, label: str) -> None:
         idx = self._det_options.get(label)
-        if idx is None:
+        if idx is None:  # "(none)": nothing selected
             self.selection = None
+            self.landmark = None
             self._update_selection()
             return
         view = self.last_view
@@ -247,6 +251,9 @@ class ClientSession(SessionPanel):
         key = self._amb_options.get(label)
         if key is not None:
             self._select(key)
+        elif self.selection is not None:  # "(none)": the pick is taken back
+            self.selection = None
+            self._update_selection()
 
     def _pick_closure(self, label: str) -> None:
         """Show a candidate closure picked from the list: its frame, its pairs, its scores."""
@@ -315,18 +322,16 @@ class ClientSession(SessionPanel):
             self.ghost = old
         self.variant = new
         service.release(old)
-        self.selection = None
+        # The frame and the selected detection stay: a re-run has the same inputs, so
+        # (frame, detection index) names the same detection in it. Landmark ids do not.
         self.landmark = None
         self.layers.clear_selection()
-        self.assoc_html.content = EMPTY_ASSOCIATION
         self.landmark_html.content = EMPTY_LANDMARK
         self._marks_key = ()
         self._amb_key = ()
         self._lc_key = ()
         self.closure_pick = None
         self.lc_html.content = closure_html(None)
-        if not new.model.finished:
-            self._set_follow(True)
         self._refresh_slow(force=True)
         self.worker.invalidate()
 
@@ -342,6 +347,7 @@ class ClientSession(SessionPanel):
         else:
             view = model.frame_view(frame)
             with self.client.atomic():
+                self._aim(view)
                 self.layers.draw(view)
                 self._draw_closures(view)
                 self._draw_ghost(frame)
@@ -432,9 +438,17 @@ class ClientSession(SessionPanel):
                 if label in self._det_options:
                     self.det_list.value = label
                 return
-        if self.selection is not None:
-            self.selection = None
-            self.assoc_html.content = EMPTY_ASSOCIATION
+        if self.selection is not None and self.selection[0] == view.frame and not view.computed:
+            self.layers.clear_selection()
+            self.assoc_html.content = (
+                f'<div id="bpda-assoc" style="font-size:0.85em">Frame {view.frame} · detection '
+                f"#{self.selection[1]}: this run has not reached frame {view.frame} yet "
+                f"(showing frame {view.shown}).</div>"
+            )
+            return
+        self.selection = None
+        self.assoc_html.content = EMPTY_ASSOCIATION
+        self.det_list.value = NONE_OPTION
         if self.landmark is not None:
             st = view.landmarks.get(self.landmark)
             if st is not None:
@@ -450,13 +464,14 @@ class ClientSession(SessionPanel):
                         self.variant.model, self.landmark, view.shown
                     ),
                 )
-                self.assoc_html.content = EMPTY_ASSOCIATION
                 return
             self.landmark_html.content = (
                 f'<div id="bpda-landmark" style="font-size:0.85em">Landmark L{self.landmark} '
                 f"does not exist at frame {view.shown}."
                 f"{landmark_existence_html(self.variant.model, self.landmark, view.shown)}</div>"
             )
+        else:
+            self.landmark_html.content = EMPTY_LANDMARK
         self.layers.clear_selection()
 
     # -- periodic (worker thread) -------------------------------------------------------
@@ -487,6 +502,7 @@ class ClientSession(SessionPanel):
             if self._reframe and model.finished and self.variant is self.app.base_variant:
                 self._reframe = False
                 self._set_camera()
+                self.worker.invalidate()  # the camera follows with the whole map's measure
                 if self._frame() == self._start_frame and model.num_frames():
                     self._goto(model.num_frames() - 1)
                 if self._tabs_built:
@@ -498,9 +514,16 @@ class ClientSession(SessionPanel):
                 head = model.num_frames() - 1
                 if head != self._frame():
                     self._goto(head)
+            elif self._waiting_for_frame(model):
+                self.worker.invalidate()
             done = model.finished
             if done or time.monotonic() - self._last_slow >= SLOW_REFRESH_S:
                 self._refresh_slow()
+
+    def _waiting_for_frame(self, model: Any) -> bool:
+        """The frame shown was not computed when drawn and the run has grown since."""
+        v = self.last_view
+        return v is not None and not v.computed and model.num_frames() - 1 > v.shown
 
     # -- lifetime -----------------------------------------------------------------------
 

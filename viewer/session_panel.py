@@ -1,6 +1,6 @@
 """The side panel of one browser's session (docs/viewer.md): its widgets, built in two
-steps (what the first frame needs, then the Re-run, Plots and Layers tabs), the camera's
-first view, and the slow refresh of its status, slider marks, lists, plots and re-run panel.
+steps (what the first frame needs, then the Re-run, Plots and Layers tabs), and the slow
+refresh of its status, slider marks, lists, plots and re-run panel.
 
 :class:`SessionPanel` is the GUI half of :class:`~bpda_slam.viewer.session.ClientSession`;
 the session's callbacks and jobs act on the widgets made here.
@@ -11,8 +11,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
-
-import numpy as np
 
 from .closures import closure_html, closure_option
 from .estimator_runs import BACKEND_MODES, STRATEGIES, Variant
@@ -33,6 +31,14 @@ software-rendered browser; the scene comes first)."""
 NONE_OPTION = "(none)"
 MAX_LIST = 400
 """At most this many entries in the list of ambiguous decisions."""
+PANEL_CSS = "<style>.mantine-Slider-markLabel{margin-top:0.32rem}</style>"
+"""The slider's mark labels sit close under the track, where the thumb covers the one it
+stands on (the last frame, where a log opens): moved down below the thumb."""
+
+
+def status_with_css(v: Variant, base: Variant) -> str:
+    """The status line, carrying :data:`PANEL_CSS` (the status element is always shown)."""
+    return PANEL_CSS + status_html(v, base)
 
 
 class SessionPanel:
@@ -57,6 +63,7 @@ class SessionPanel:
     _amb_options: dict[str, tuple[int, int]]
     _lc_key: tuple[Any, ...]
     _lc_options: dict[str, int]
+    _build_camera_controls: Callable[[Any], None]  # SessionCamera
 
     # -- GUI ---------------------------------------------------------------------------
 
@@ -72,7 +79,7 @@ class SessionPanel:
             pass
         model = self.variant.model
         total = max(model.total_frames, 1)
-        self.status_html = gui.add_html(status_html(self.variant, self.app.base_variant))
+        self.status_html = gui.add_html(status_with_css(self.variant, self.app.base_variant))
         self.slider = gui.add_slider(
             "Frame",
             min=0,
@@ -89,6 +96,7 @@ class SessionPanel:
         self.jump = gui.add_button_group(
             "Jump", ("◀ ambiguous", "ambiguous ▶", "◀ tempered", "tempered ▶")
         )
+        self._build_camera_controls(gui)
         self.follow_box = gui.add_checkbox(
             "Follow live",
             self.follow,
@@ -185,48 +193,13 @@ class SessionPanel:
     def _post_value(self, fn: Callable[[str], None], value: str) -> None:
         self.worker.post(lambda: fn(value))
 
-    def _set_camera(self) -> None:
-        """Look down at the whole run: the trajectory and the landmarks of its last frame
-        (for a run still streaming, the whole ground-truth world when known)."""
-        model = self.variant.model
-        inputs = model.inputs
-        pts: list[np.ndarray] = []
-        gt = inputs.ground_truth_positions()
-        if gt is not None and len(gt):
-            pts.append(np.asarray(gt))
-        n = model.num_frames()
-        if model.finished and n:
-            view = model.frame_view(n - 1)
-            pts.append(view.trajectory_positions)
-            pts += [np.array([s.mean for s in view.landmarks.values()]).reshape(-1, 3)]
-        elif inputs.ground_truth_landmarks:
-            pts.append(np.array([g.position for g in inputs.ground_truth_landmarks]))
-        if not pts:
-            return
-        allp = np.concatenate([p.reshape(-1, 3) for p in pts])
-        allp = allp[np.isfinite(allp).all(axis=1)]
-        if not len(allp):
-            return
-        lo, hi = allp.min(axis=0), allp.max(axis=0)
-        self.layers.set_grid(lo, hi)
-        center = 0.5 * (lo + hi)
-        center[2] = 0.0
-        ext = float(max(np.max((hi - lo)[:2]), 6.0))
-        try:
-            cam = self.client.camera
-            cam.up_direction = (0.0, 0.0, 1.0)
-            cam.position = tuple(center + np.array([0.0, -0.55, 0.95]) * ext)
-            cam.look_at = tuple(center)  # after position (which moves look_at along)
-        except (AttributeError, RuntimeError, ValueError):
-            pass
-
     def _refresh_slow(self, force: bool = False) -> None:
         """Status, slider marks, the ambiguous list, plots and the re-run panel."""
         if not self._tabs_built:
             return
         self._last_slow = time.monotonic()
         model = self.variant.model
-        self.status_html.content = status_html(self.variant, self.app.base_variant)
+        self.status_html.content = status_with_css(self.variant, self.app.base_variant)
         total = max(model.total_frames, 1)
         if int(self.slider.max) != total - 1:
             self.slider.max = total - 1
