@@ -48,6 +48,9 @@ opened when no browser has drawn a frame by then (else
 class ViewerApp:
     """A viser server showing one run (and its live variants) to any number of browsers."""
 
+    session_class: type[ClientSession] = ClientSession
+    """What each browser gets (the two-log view of :mod:`.compare` gives its own)."""
+
     def __init__(
         self,
         model: RunModel,
@@ -113,7 +116,7 @@ class ViewerApp:
             variant.subscribers = max(0, variant.subscribers - 1)
 
     def _connect(self, client: Any) -> None:
-        session = ClientSession(self, client)
+        session = self.session_class(self, client)
         with self._lock:
             self.sessions[client.client_id] = session
 
