@@ -8,7 +8,7 @@ Everything is under ``/api`` and documented by the generated OpenAPI (``/openapi
   ``GET /api/logs/{name}/frames/{frame}``, ``GET /api/logs/{name}/associations``,
   ``GET /api/logs/{name}/download``, ``POST /api/logs/{name}/open`` (show it in the viewer);
 - ``POST /api/runs``, ``GET /api/runs``, ``GET /api/runs/{id}``, ``DELETE /api/runs/{id}``;
-- ``GET /api/viewer``.
+- ``GET /api/viewer``, ``POST /api/viewer/pair`` (two logs of the same inputs side by side).
 
 The pieces are library objects of their own: :class:`~bpda_slam.app.service.logs.LogStore`
 (the logs directory), :class:`~bpda_slam.app.service.runs.RunManager` (worker processes) and
@@ -50,6 +50,7 @@ from .models import (
     Health,
     LogDetail,
     LogInfo,
+    PairRequest,
     RunRequest,
     RunStatus,
     ViewerStatus,
@@ -164,8 +165,11 @@ def _http(exc: LogStoreError, close: bool = False) -> HTTPException:
     return HTTPException(status_code=exc.status, detail=str(exc), headers=CLOSE if close else None)
 
 
-def _viewer_status(service: Service, request: Request) -> dict[str, Any]:
-    status = service.viewer.status()
+def _viewer_status(
+    service: Service, request: Request, status: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The viewer's status (``status``, else the current one) with its URL for ``request``."""
+    status = service.viewer.status() if status is None else dict(status)
     if status["port"] is not None:
         host = request.url.hostname or "127.0.0.1"
         status["url"] = f"{request.url.scheme}://{host}:{status['port']}/"
@@ -445,6 +449,36 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         except ViewerStartError as exc:
             raise HTTPException(status_code=503, detail=str(exc)) from None
         return _viewer_status(service, request)
+
+    @api.post(
+        "/viewer/pair",
+        response_model=ViewerStatus,
+        tags=["viewer"],
+        responses={
+            409: {"description": "not a run log, or the two are not runs of the same inputs"},
+            503: {"description": "viewer failed"},
+        },
+    )
+    def open_pair_in_viewer(body: PairRequest, request: Request) -> dict[str, Any]:
+        """Show two run logs of the same inputs side by side in the viewer (docs/viewer.md
+        "Two runs side by side"): ``a``'s map with ``b`` as the ghost, both metrics and the
+        detections they associated differently. Refused (409, with the reason) when their
+        inputs differ; the log shown before stays then."""
+        from bpda_slam.viewer.compare_inputs import PairError, check_same_inputs, input_identity
+
+        try:
+            pa = service.store.require_runlog(body.a)
+            pb = service.store.require_runlog(body.b)
+            check_same_inputs(input_identity(pa), input_identity(pb))
+            status = service.viewer.open(pa, body.a, (pb, body.b))
+        except LogStoreError as exc:
+            raise _http(exc) from None
+        except PairError as exc:  # name the logs, not where the server keeps them
+            text = str(exc).replace(str(pa), repr(body.a)).replace(str(pb), repr(body.b))
+            raise HTTPException(status_code=409, detail=text) from None
+        except ViewerStartError as exc:
+            raise HTTPException(status_code=503, detail=str(exc)) from None
+        return _viewer_status(service, request, status)
 
     @api.get("/viewer", response_model=ViewerStatus, tags=["viewer"])
     def viewer_status(request: Request) -> dict[str, Any]:

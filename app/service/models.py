@@ -15,6 +15,7 @@ class _Out(BaseModel):
 class ViewerStatus(_Out):
     running: bool
     log: str | None = Field(description="the log shown")
+    compare: str | None = Field(None, description="the second log of a pair, drawn as the ghost")
     port: int | None = Field(description="port the viewer serves on")
     requested_port: int
     url: str | None = Field(None, description="the viewer's address as seen by this request")
@@ -139,6 +140,18 @@ class FrameStateOut(_Out):
     detections: list[DetectionOut]
     associations: list[AssociationOut]
     timings: dict[str, float | None]
+
+
+class PairRequest(BaseModel):
+    """``POST /api/viewer/pair``: two run logs of the same inputs to show side by side."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"a": "gmm.mcap", "b": "nn.mcap"}]},
+    )
+
+    a: str = Field(min_length=1, max_length=255, description="the log shown (its map)")
+    b: str = Field(min_length=1, max_length=255, description="the log drawn as the ghost")
 
 
 class RunRequest(BaseModel):

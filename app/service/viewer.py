@@ -1,14 +1,16 @@
 """The viewer beside the service (``docs/service.md``): one browser-viewer process
 (``bpda_slam.viewer.serve_log``, viser) on the viewer port, showing one run log at a time.
 
-``POST /api/logs/{name}/open`` asks :class:`ViewerManager` to show a log: when another log is
-shown, its viewer process is stopped and a new one started on the same port, so a viewer tab
-that is already open reconnects by itself (viser's client retries) and shows the new log. The
-viewer runs in its own process so that its rendering never competes with the API for the GIL
-and a viewer failure cannot take the server down.
+``POST /api/logs/{name}/open`` asks :class:`ViewerManager` to show a log, ``POST
+/api/viewer/pair`` two logs of the same inputs side by side (``bpda_slam.viewer.serve_pair``,
+docs/viewer.md "Two runs side by side"): when another log is shown, its viewer process is
+stopped and a new one started on the same port, so a viewer tab that is already open
+reconnects by itself (viser's client retries) and shows the new log. The viewer runs in its
+own process so that its rendering never competes with the API for the GIL and a viewer
+failure cannot take the server down.
 
-The child (``python -m bpda_slam.app.service.viewer LOG HOST PORT``) prints one JSON line
-``{"port": ..., "url": ...}`` once it serves, and stops when its standard input closes (the
+The child (``python -m bpda_slam.app.service.viewer LOG HOST PORT [LOG_B]``) prints one JSON
+line ``{"port": ..., "url": ...}`` once it serves, and stops when its standard input closes (the
 service stops it that way, and a service that dies takes its viewer with it).
 """
 
@@ -45,29 +47,40 @@ class ViewerManager:
         self._log: str | None = None
         self._port: int | None = None
         self._path: Path | None = None
+        self._compare: tuple[Path, str] | None = None
         self._tail: list[str] = []
         self._pump_thread: threading.Thread | None = None
 
     def status(self) -> dict[str, Any]:
-        """``running``, the ``log`` shown, the ``port`` it serves on (the requested one unless
-        that was taken: viser then takes the next free one)."""
+        """``running``, the ``log`` shown (and the log it is ``compare``d with), the ``port`` it
+        serves on (the requested one unless that was taken: viser then takes the next free
+        one)."""
         with self._lock:
-            alive = self._proc is not None and self._proc.poll() is None
-            return {
-                "running": alive,
-                "log": self._log if alive else None,
-                "port": self._port if alive else None,
-                "requested_port": self.requested_port,
-            }
+            return self._status_locked()
 
-    def open(self, path: Path, name: str) -> dict[str, Any]:
-        """Show run log ``path`` (named ``name``); returns :meth:`status`."""
+    def open(
+        self, path: Path, name: str, compare: tuple[Path, str] | None = None
+    ) -> dict[str, Any]:
+        """Show run log ``path`` (named ``name``), or with ``compare`` (a path and name) the
+        two side by side; returns :meth:`status`. Concurrent calls are served one after the
+        other, and each answers with the viewer it started (or found already showing)."""
         with self._lock:
             alive = self._proc is not None and self._proc.poll() is None
-            if not (alive and self._log == name and self._path == path):
+            same = self._log == name and self._path == path and self._compare == compare
+            if not (alive and same):
                 self._stop_locked()
-                self._start_locked(path, name)
-        return self.status()
+                self._start_locked(path, name, compare)
+            return self._status_locked()
+
+    def _status_locked(self) -> dict[str, Any]:
+        alive = self._proc is not None and self._proc.poll() is None
+        return {
+            "running": alive,
+            "log": self._log if alive else None,
+            "compare": self._compare[1] if alive and self._compare else None,
+            "port": self._port if alive else None,
+            "requested_port": self.requested_port,
+        }
 
     def stop(self) -> None:
         with self._lock:
@@ -75,7 +88,7 @@ class ViewerManager:
 
     # -- internals -------------------------------------------------------------------------
 
-    def _start_locked(self, path: Path, name: str) -> None:
+    def _start_locked(self, path: Path, name: str, compare: tuple[Path, str] | None) -> None:
         cmd = [
             sys.executable,
             "-m",
@@ -84,6 +97,10 @@ class ViewerManager:
             self.host,
             str(self.requested_port),
         ]
+        what = name
+        if compare is not None:
+            cmd.append(str(compare[0]))
+            what = f"{name} and {compare[1]}"
         proc = subprocess.Popen(
             cmd,
             stdin=subprocess.PIPE,
@@ -105,9 +122,10 @@ class ViewerManager:
                 why = "exited" if proc.poll() is not None else "did not start in time"
                 _stop_process(proc, pump)
                 raise ViewerStartError(
-                    f"the viewer {why} for {name!r}: " + " | ".join(self._tail[-8:])
+                    f"the viewer {why} for {what!r}: " + " | ".join(self._tail[-8:])
                 )
         self._proc, self._log, self._path, self._port = proc, name, path, int(ready["port"])
+        self._compare = compare
         self._pump_thread = pump
 
     def _pump(self, stream: IO[str] | None, ready: dict[str, Any], got: threading.Event) -> None:
@@ -127,6 +145,7 @@ class ViewerManager:
 
     def _stop_locked(self) -> None:
         proc, self._proc, self._log, self._port, self._path = self._proc, None, None, None, None
+        self._compare = None
         pump, self._pump_thread = self._pump_thread, None
         if proc is not None:
             _stop_process(proc, pump)
@@ -163,17 +182,25 @@ def _stop_process(proc: subprocess.Popen[str], pump: threading.Thread | None = N
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m bpda_slam.app.service.viewer LOG HOST PORT``: serve LOG until stdin closes."""
+    """``python -m bpda_slam.app.service.viewer LOG HOST PORT [LOG_B]``: serve LOG (or LOG and
+    LOG_B side by side) until stdin closes."""
     args = sys.argv[1:] if argv is None else argv
-    if len(args) != 3:
-        print("usage: python -m bpda_slam.app.service.viewer LOG HOST PORT", file=sys.stderr)
+    if len(args) not in (3, 4):
+        print(
+            "usage: python -m bpda_slam.app.service.viewer LOG HOST PORT [LOG_B]", file=sys.stderr
+        )
         return 2
     log, host, port = args[0], args[1], int(args[2])
-    from bpda_slam.viewer.app import serve_log
-
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    handle = serve_log(log, host=host, port=port, block=False, announce=False)
+    if len(args) == 4:
+        from bpda_slam.viewer.compare import serve_pair
+
+        handle = serve_pair(log, args[3], host=host, port=port, block=False, announce=False)
+    else:
+        from bpda_slam.viewer.app import serve_log
+
+        handle = serve_log(log, host=host, port=port, block=False, announce=False)
     print(json.dumps({"port": handle.port, "url": handle.url, "log": log}), flush=True)
 
     def watch_stdin() -> None:

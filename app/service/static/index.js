@@ -84,6 +84,44 @@ async function openInViewer(name) {
   }
 }
 
+// Two run logs of the same inputs side by side (docs/viewer.md "Two runs side by side"); the
+// server refuses (409, with the reason) when their inputs differ.
+async function openPair(event) {
+  event.preventDefault();
+  const a = document.getElementById("pair-a").value;
+  const b = document.getElementById("pair-b").value;
+  if (!a || !b) {
+    setMessage("pair-message", "pick two run logs", false);
+    return;
+  }
+  const win = window.open("", "bpda-viewer");
+  if (win) win.document.body.textContent = `comparing ${a} and ${b} in the viewer…`;
+  try {
+    const status = await api("/api/viewer/pair", {
+      method: "POST",
+      headers: { "Content-Type": "application/json" },
+      body: JSON.stringify({ a, b }),
+    });
+    showViewerLink(status.url);
+    setMessage("pair-message", `viewer shows ${a} with ${b}: ${status.url}`, true);
+    if (win) win.location.href = status.url;
+  } catch (err) {
+    if (win) win.close();
+    setMessage("pair-message", `cannot compare ${a} and ${b}: ${err.message}`, false);
+  }
+}
+
+function fillPairChoices(logs) {
+  const names = logs.filter((l) => l.kind === "runlog" && l.frames).map((l) => l.name);
+  ["pair-a", "pair-b"].forEach((id, k) => {
+    const select = document.getElementById(id);
+    const keep = select.value;
+    select.replaceChildren(...names.map((n) => el("option", { value: n }, n)));
+    if (names.includes(keep)) select.value = keep;
+    else if (names.length > k) select.value = names[k];
+  });
+}
+
 async function cancelRun(id) {
   try {
     await api(`/api/runs/${encodeURIComponent(id)}`, { method: "DELETE" });
@@ -210,6 +248,7 @@ async function refreshLogs() {
   const body = document.querySelector("#logs tbody");
   body.replaceChildren(...(logs.length ? logs.map(logRow)
     : [el("tr", { class: "empty" }, el("td", { colspan: 11 }, "no logs yet"))]));
+  fillPairChoices(logs);
   const options = document.getElementById("dataset-options");
   for (const opt of options.querySelectorAll("option.log")) opt.remove();
   for (const l of logs) {
@@ -245,6 +284,7 @@ async function loadChoices() {
 
 document.getElementById("run-form").addEventListener("submit", startRun);
 document.getElementById("upload-form").addEventListener("submit", upload);
+document.getElementById("pair-form").addEventListener("submit", openPair);
 loadChoices().then(refreshLogs);
 refreshRuns();
 refreshHealth();
