@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from helpers.compare_logs import PAIR_SPEC, expected_disagreements, run_logs
 from test_viewer_browser import ARTIFACTS, CHROMIUM, FLAGS, open_page, wait_frame
@@ -169,6 +170,19 @@ def make_docs_screenshot(out: Path = ROOT / "docs" / "viewer-compare.png") -> Pa
                     f"#bpda-cmp-pair:has-text('Frame {d.frame} · detection #{d.index}')",
                     timeout=60_000,
                 )
+                s = next(iter(handle.app.sessions.values()))
+                assert s.worker.idle(30)
+                view = handle.model.frame_view(d.frame)
+                rec = next(r for r in view.associations if r.index == d.index)
+                z = np.asarray(rec.position_world)
+                pose = view.T_world_body[:3, 3]
+                mid = 0.5 * (z + pose)
+                dist = max(float(np.linalg.norm(z - pose)), 3.0)
+                away = (mid - pose) / max(float(np.linalg.norm(mid - pose)), 1e-6)
+                s.client.camera.position = tuple(
+                    mid - 0.9 * dist * away + np.array([0.0, 0.0, 0.9 * dist])
+                )
+                s.client.camera.look_at = tuple(mid)
                 time.sleep(8.0)
                 page.screenshot(path=str(out))
                 b.close()
