@@ -141,6 +141,12 @@ def test_logs_of_different_inputs_are_refused(
     short = run_logs("sim:clutter?frames=40", tmp_path / "short", ("nn",))["nn"]
     with pytest.raises(ValueError, match="150 and 40 input frames"):
         build_comparison(a, short)
+    from bpda_slam.datasets.registry import open_dataset
+    from bpda_slam.datasets.scenario import write_scenario
+
+    scenario = write_scenario(open_dataset("sim:office?frames=5"), tmp_path / "scen.mcap")
+    with pytest.raises(ValueError, match=r"not a bpda-slam run log; a pair is two run logs"):
+        build_comparison(scenario, a)
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file")
     with pytest.raises(ValueError, match=r"junk\.mcap"):

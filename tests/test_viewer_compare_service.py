@@ -139,3 +139,44 @@ def test_concurrent_pair_requests(client: httpx.Client, server: ServiceProcess) 
     assert v["running"] and (v["log"], v["compare"]) in shown
     assert viewer_serves(server.viewer_port)
     assert len(viewer_processes(server.viewer_port)) == 1
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium")
+def test_index_page_opens_a_pair(server: ServiceProcess) -> None:
+    """Pick two logs on the index page: different inputs say why; the same inputs open the
+    viewer's two-log view in a second tab."""
+    from playwright.sync_api import sync_playwright
+
+    from bpda_slam.app.bench.viewer import CHROMIUM_FLAGS
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=list(CHROMIUM_FLAGS))
+        context = browser.new_context(viewport={"width": 1400, "height": 900})
+        page = context.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(server.url + "/")
+        page.wait_for_selector("#pair-b option[value='other.mcap']", state="attached")
+        page.select_option("#pair-a", "gmm.mcap")
+        page.select_option("#pair-b", "other.mcap")
+        page.click("#pair-open")
+        page.wait_for_selector(
+            "#pair-message:has-text('not runs of the same inputs')", timeout=120_000
+        )
+        assert "cannot compare gmm.mcap and other.mcap" in page.inner_text("#pair-message")
+        page.select_option("#pair-b", "nn.mcap")
+        with context.expect_page(timeout=120_000) as new_tab:
+            page.click("#pair-open")
+        viewer = new_tab.value
+        viewer.wait_for_url(f"**:{server.viewer_port}/**", timeout=120_000)
+        viewer.wait_for_selector("#bpda-cmp-count", timeout=120_000)
+        assert "associated differently" in viewer.inner_text("#bpda-cmp-count")
+        head = viewer.inner_text("#bpda-cmp-head")
+        assert "gmm.mcap" in head and "nn.mcap" in head
+        page.wait_for_selector("#pair-message:has-text('viewer shows gmm.mcap with nn.mcap')")
+        assert not errors, errors
+        context.close()
+        browser.close()

@@ -69,13 +69,19 @@ def _frame_digest(frame: object) -> str:
 def input_identity(path: str | Path) -> InputIdentity:
     """Read the inputs of run log ``path`` and identify them; raises :class:`PairError`
     naming the file when it is not a run log or cannot be read."""
-    from bpda_slam.datasets.runlog import open_log
+    from bpda_slam.datasets.runlog import RunLogError, open_log
     from bpda_slam.datasets.scenario import iter_scenario
 
     p = Path(path)
     try:
         with open_log(p, max_frames=1) as log:
             dataset = log.dataset_name
+    except RunLogError as exc:
+        hint = ""
+        if "not a bpda-slam run log" in str(exc):  # a scenario, most likely
+            hint = f"; a pair is two run logs (`bpda-slam run {p.name} --log RUN.mcap` writes one)"
+        raise PairError(f"{exc}{hint}") from exc
+    try:
         counts: list[int] = []
         digests: list[str] = []
         with iter_scenario(p) as reader:
@@ -83,10 +89,9 @@ def input_identity(path: str | Path) -> InputIdentity:
             for frame in reader:
                 counts.append(len(frame.detections))
                 digests.append(_frame_digest(frame))
-    except PairError:
-        raise
-    except (OSError, ValueError) as exc:  # RunLogError and ScenarioError are ValueErrors
-        raise PairError(f"{p}: cannot be shown as one of a pair: {exc}") from exc
+    except (OSError, ValueError) as exc:  # ScenarioError is a ValueError
+        text = str(exc)
+        raise PairError(text if str(p) in text else f"{p}: {text}") from exc
     return InputIdentity(p, dataset, names, tuple(counts), tuple(digests))
 
 

@@ -186,6 +186,7 @@ class PairSession(ClientSession):
         gui = self.client.gui
         with contextlib.suppress(AttributeError):  # older viser: the default width
             gui.main_panel.set_width(PAIR_PANEL_WIDTH)
+        self.legend.content = self.legend.content.replace("previous run", "run B (ghost)")
         try:
             order: float | None = float(self.tabs.order) - 0.5  # above the tabs
         except (AttributeError, TypeError, ValueError):
