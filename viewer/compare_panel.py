@@ -172,6 +172,8 @@ class PairSession(ClientSession):
         self.cmp_pick: int | None = None
         """The picked disagreement (its position in ``comparison.items``)."""
         self._cmp_order: list[int] = []
+        self._cmp_at = {d.key: k for k, d in enumerate(self.comparison.items)}
+        """Position in ``comparison.items`` of each disagreeing detection."""
         self._cmp_options: dict[str, int] = {}
         self._b_read = False
         super().__init__(app, client)
@@ -220,9 +222,7 @@ class PairSession(ClientSession):
 
     def _fill_list(self, by: SortBy) -> None:
         items = self.comparison.items
-        order = sort_disagreements(items, by)
-        pos = {id(d): k for k, d in enumerate(items)}
-        self._cmp_order = [pos[id(d)] for d in order]
+        self._cmp_order = [self._cmp_at[d.key] for d in sort_disagreements(items, by)]
         self._cmp_options = {}
         labels = [NONE_OPTION]
         for k in self._cmp_order:
@@ -297,9 +297,11 @@ class PairSession(ClientSession):
             else next((r for r in view_b.associations if r.index == sel[1]), None)
         )
         c = self.comparison
-        d = next((x for x in c.items if x.key == sel), None)
-        if d is not None:
-            option = html.escape(disagreement_option(c.items.index(d), d))
+        k = self._cmp_at.get(sel)
+        fa = fb = twin_a = twin_b = None
+        if k is not None:
+            d = c.items[k]
+            option = html.escape(disagreement_option(k, d))
             note = f"<div style='font-size:0.82em'><b>disagreement</b> {option}</div>"
             fa, fb, twin_a = d.a.final, d.b.final, d.counterpart
             twin_b = None if fb is None else c.correspondence.b_to_a.get(fb)
@@ -307,7 +309,6 @@ class PairSession(ClientSession):
             note = (
                 "<div style='font-size:0.82em;color:#1e8449'>the runs agree on this detection</div>"
             )
-            fa = fb = twin_a = twin_b = None
         ins_a = _inspector(self.variant.model, view, rec_a)
         ins_b = (
             "<div>still reading run B…</div>"
@@ -315,8 +316,8 @@ class PairSession(ClientSession):
             else _inspector(model_b, view_b, rec_b)
         )
         self.cmp_html.content = pair_html(
-            side_html("A", c.label_a, fa, twin_a, ins_a, disagrees=d is not None),
-            side_html("B", c.label_b, fb, twin_b, ins_b, disagrees=d is not None),
+            side_html("A", c.label_a, fa, twin_a, ins_a, disagrees=k is not None),
+            side_html("B", c.label_b, fb, twin_b, ins_b, disagrees=k is not None),
             note,
         )
         self._draw_b_choice(rec_b, view_b)
@@ -329,6 +330,7 @@ class PairSession(ClientSession):
             if st is not None:
                 seg = np.array([[np.asarray(rec.position_world), np.asarray(st.mean)]])
         self._b_choice.set(seg, GHOST_COLOR)
+        self._b_choice.show(self.layers.flags.ghost)
 
     def _refresh_rerun(self) -> None:
         """The pair view has no re-runs: the Re-run tab says so; the metrics of both runs
