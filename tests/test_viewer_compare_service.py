@@ -18,6 +18,7 @@ import pytest
 from helpers.compare_logs import PAIR_SPEC, run_logs
 from helpers.service import ServiceProcess, port_open
 
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 CONCURRENT = 6
 
 
@@ -167,6 +168,8 @@ def test_index_page_opens_a_pair(server: ServiceProcess) -> None:
             "#pair-message:has-text('not runs of the same inputs')", timeout=120_000
         )
         assert "cannot compare gmm.mcap and other.mcap" in page.inner_text("#pair-message")
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "compare-index-refused.png"), full_page=True)
         page.select_option("#pair-b", "nn.mcap")
         with context.expect_page(timeout=120_000) as new_tab:
             page.click("#pair-open")
@@ -177,6 +180,7 @@ def test_index_page_opens_a_pair(server: ServiceProcess) -> None:
         head = viewer.inner_text("#bpda-cmp-head")
         assert "gmm.mcap" in head and "nn.mcap" in head
         page.wait_for_selector("#pair-message:has-text('viewer shows gmm.mcap with nn.mcap')")
+        viewer.screenshot(path=str(ARTIFACTS / "compare-index-viewer.png"))
         assert not errors, errors
         context.close()
         browser.close()
