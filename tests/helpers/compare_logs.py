@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 PAIR_SPEC = "sim:clutter?frames=150"
-"""A shortened sim:clutter: about 25 detections that bpda-gmm and nn associate differently,
-in seconds."""
+"""A shortened sim:clutter, quick to run, on which bpda-gmm and nn still associate enough
+detections differently (docs/viewer.md "Two runs side by side" gives the count)."""
 STRATEGIES = ("bpda-gmm", "nn")
 
 
