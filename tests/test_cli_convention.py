@@ -469,7 +469,6 @@ def test_view_strategy_on_two_logs_is_refused(files: dict[str, Path]) -> None:
 def test_view_two_logs_side_by_side(files: dict[str, Path], tmp_path: Path) -> None:
     """Two run logs of the same inputs open in one viewer; two of different inputs are
     refused with a message naming both, before any browser could use the server."""
-    pytest.importorskip("bpda_slam.viewer.compare")
     from bpda_slam.viewer.protocol_client import ProtocolClient
 
     other = tmp_path / "nn.mcap"
@@ -494,3 +493,4 @@ def test_view_two_logs_side_by_side(files: dict[str, Path], tmp_path: Path) -> N
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "error: " in proc.stderr and "Traceback" not in proc.stderr
     assert different.name in proc.stderr and files["log"].name in proc.stderr
+    assert "bpda-slam viewer (" not in proc.stdout + proc.stderr  # refused before serving

@@ -133,11 +133,14 @@ def _view_pair(a: Path, b: Path, host: str, port: int) -> None:
     )
     for path in (a, b):
         require(path, RUN_LOG, frozenset({Kind.RUN_LOG, Kind.MCAP}), hint)
-    try:
-        from bpda_slam.viewer.compare import serve_pair
-    except ImportError as exc:
-        fail(f"comparing two run logs needs bpda_slam.viewer.compare, which is missing: {exc}")
+    from bpda_slam.viewer.compare import serve_pair
+    from bpda_slam.viewer.compare_inputs import PairError, check_same_inputs, input_identity
     from bpda_slam.viewer.server import announce, start_server
+
+    try:  # refused before a URL is printed (serve_pair checks again: it is a library call)
+        check_same_inputs(input_identity(a), input_identity(b))
+    except PairError as exc:
+        fail(str(exc))
 
     stop_on_sigterm()
     server = start_server(host, port, f"bpda-slam · {a.name} vs {b.name}")
