@@ -15,6 +15,7 @@ from ..types import Odometry
 from .closure import _ClosureFactorsMixin
 from .estimates import _EstimatesMixin
 from .incremental import _IncrementalMixin
+from .recording import BackendRecording, IsamSettings, RecordingISAM2
 from .recovery import _RecoveryMixin
 from .registry import (
     BackendError,
@@ -120,6 +121,7 @@ class Backend(
         self.recovery_events: list[RecoveryEvent] = []
         self.update_ms: list[float] = []
         self.relinearized: list[int] = []  # semantic factors re-linearised per update
+        self._recording: BackendRecording | None = None  # off: plain iSAM2 objects (record)
 
     @classmethod
     def from_config(cls, config: BackendConfig) -> Backend:
@@ -145,6 +147,22 @@ class Backend(
         """The current iSAM2 object (replaced after a recovery); for inspection only."""
         self._adopt_final()
         return self._isam
+
+    def record(self, recording: BackendRecording) -> None:
+        """Record every GTSAM call of this back-end into ``recording`` from now on (its
+        replay is the run's floor, :mod:`.recording`); only before the first update, so that
+        the recording starts from an empty iSAM2."""
+        if self._isam_updates or self._frames or self._recording is not None:
+            raise BackendError("record: only a fresh back-end can be recorded, once")
+        self._recording = recording
+        self._isam = self._new_isam()
+
+    def _new_isam(self) -> gtsam.ISAM2 | RecordingISAM2:
+        """A fresh iSAM2 with the current parameters; wrapped when recording."""
+        isam = gtsam.ISAM2(self._params)
+        if self._recording is None:
+            return isam
+        return self._recording.wrap(isam, IsamSettings.of(self._params, self.relinearize_threshold))
 
     @property
     def frames(self) -> list[int]:

@@ -67,7 +67,7 @@ class _RecoveryMixin:
 
     def _rebuild(self, values: gtsam.Values) -> None:
         """A fresh iSAM2 holding every registered factor, linearised at ``values``."""
-        self._isam = gtsam.ISAM2(self._params)
+        self._isam = self._new_isam()
         handles = list(self._entries)
         graph = gtsam.NonlinearFactorGraph()
         for h in handles:

@@ -101,6 +101,9 @@ class _ConvergedSolveMixin:
             if entry.semantic is None and entry.factor is not None:
                 others.add(entry.factor)
         table = detection_table([e.semantic.factor for e in semantic]) if semantic else None
+        rec = self._recording
+        if rec is not None:
+            rec.batch_start(est, others)
         prev = _arrays(est)
         cost = self._total_cost(others, table, est)
         costs = [cost]
@@ -120,12 +123,16 @@ class _ConvergedSolveMixin:
                     system = _damped(linear, diagonal, lam)
                 else:
                     system = linear
+                if rec is not None:
+                    rec.batch_trial(it, system)
                 candidate = est.retract(system.optimize())
                 cur = _arrays(candidate)
                 change = _max_change(prev, cur)
                 new_cost = self._total_cost(others, table, candidate)
                 if new_cost <= cost:
                     accepted = True
+                    if rec is not None:
+                        rec.batch_kept()
                     if lam > 0.0:
                         lam = 0.0 if lam / 10.0 < _LAMBDA_MIN else lam / 10.0
                     break
