@@ -223,6 +223,16 @@ def write_report(
     # 4. scaling
     md += _scaling_md(suite, res, out_dir, ctx, data)
 
+    # the floor (the speed suite)
+    speed = [res[s] for s in suite.speed_specs() if s in res]
+    if speed:
+        from .speed import speed_md
+
+        rows = [r.metrics for r in speed if r.ok]
+        failed = [f"{r.spec.describe()} failed: {r.error}" for r in speed if not r.ok]
+        md += speed_md(rows, failed, out_dir, ctx.caption([suite.seeds[0]]))
+        data["speed"] = rows
+
     md.append(
         "_results.json holds every run's metrics and the aggregates of every table; "
         "journal.jsonl the raw results in the order they finished._"

@@ -52,6 +52,8 @@ class TaskKind(enum.Enum):
     """The same run with and without a run log, timed back to back."""
     SCALING = "scaling"
     """Association time per detection against synthetic maps of growing size."""
+    SPEED = "speed"
+    """A run against its floor, alternated (:mod:`bpda_slam.app.bench.speed`)."""
 
 
 def _freeze(value: Any) -> Any:
@@ -82,6 +84,8 @@ class RunSpec:
             return f"scaling ({self.strategy})"
         if self.kind is TaskKind.LOG_OVERHEAD:
             return f"log overhead ({self.strategy} on {self.dataset})"
+        if self.kind is TaskKind.SPEED:
+            return f"speed against the floor ({self.strategy} on {self.dataset})"
         sets = ", ".join(f"{k}={v}" for k, v in self.overrides)
         head = f"{self.strategy} on {self.dataset} seed {self.seed}"
         return head + (f" [{sets}]" if sets else "")
@@ -196,6 +200,11 @@ def execute(spec: RunSpec) -> RunResult:
             metrics = measure_association_scaling(
                 strategy=spec.strategy, seed=spec.seed, **dict(spec.params)
             )
+            return RunResult(spec, metrics, None, time.perf_counter() - t0)
+        if spec.kind is TaskKind.SPEED:
+            from .speed import measure_speed
+
+            metrics = measure_speed(spec.dataset, spec.strategy, spec.seed, **dict(spec.params))
             return RunResult(spec, metrics, None, time.perf_counter() - t0)
         if spec.kind is TaskKind.LOG_OVERHEAD:
             metrics = measure_log_overhead(

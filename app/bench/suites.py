@@ -26,8 +26,10 @@ import numpy as np
 from bpda_slam.core.config import Config, ConfigError, Strategy, apply_overrides
 
 from .runner import ALL_STRATEGIES, BenchError, RunSpec, TaskKind
+from .speed import ALTERNATIONS as SPEED_ALTERNATIONS
+from .speed import SPEED_DATASETS
 
-SUITES = ("quick", "full", "custom")
+SUITES = ("quick", "full", "speed", "custom")
 
 #: Frames of every simulated sequence in the quick suite (the worlds are those of the presets;
 #: a shorter run is a prefix of the full one: docs/simulation.md).
@@ -152,6 +154,9 @@ class Suite:
     scaling_frames: int = 0
     log_overhead: str | None = None
     log_repeats: int = 1
+    speed: tuple[str, ...] = ()
+    """Data sets timed against their floor (:mod:`.speed`)."""
+    speed_alternations: int = 3
     timebox_s: float | None = None
     timeboxes: tuple[tuple[str, str, float], ...] = ()
     """(data set prefix, strategy, seconds): a tighter time limit for those runs."""
@@ -227,10 +232,24 @@ class Suite:
             params=(("repeats", self.log_repeats),),
         )
 
+    def speed_specs(self) -> list[RunSpec]:
+        """One measurement per data set of :attr:`speed`: ``bpda-gmm``, the first seed."""
+        return [
+            RunSpec(
+                d,
+                Strategy.BPDA_GMM.value,
+                self.seeds[0],
+                kind=TaskKind.SPEED,
+                params=(("alternations", self.speed_alternations),),
+            )
+            for d in self.speed
+        ]
+
     def specs(self) -> list[RunSpec]:
         """Every run of the suite once, in section order (measurement tasks first: they time
         the machine, so they run while it is least disturbed by the suite's other workers)."""
         out: list[RunSpec] = [s for s in (self.scaling_spec(), self.log_spec()) if s]
+        out += self.speed_specs()
         out += [c[-1] for c in self.comparison_cells()]
         out += [c[-1] for c in self.ablation_cells()]
         out += [c[-1] for c in self.sensitivity_cells()]
@@ -367,12 +386,51 @@ def custom_suite(datasets: Sequence[str], strategies: Sequence[str], seeds: Sequ
     )
 
 
+def speed_suite(
+    datasets: Sequence[str] | None = None, alternations: int = SPEED_ALTERNATIONS
+) -> Suite:
+    """Each of ``datasets`` (default :data:`SPEED_DATASETS`, those registered here) timed
+    against its floor, ``bpda-gmm`` seed 1, run and floor alternated ``alternations`` times
+    (:mod:`.speed`)."""
+    names = SPEED_DATASETS if datasets is None else tuple(datasets)
+    if datasets is None:
+        known = {i.name for i in _registered()}
+        missing = [d for d in names if d not in known]
+        names = tuple(d for d in names if d in known)
+    else:
+        missing = []
+    notes = [
+        "Speed: a plain run, an instrumented (recorded) run and the floor (the recording "
+        f"replayed) alternate {alternations} time(s) per data set in one process; medians.",
+    ]
+    if missing:
+        notes.append(f"Not registered here, left out: {', '.join(missing)}.")
+    return Suite(
+        name="speed",
+        seeds=(1,),
+        comparison=(),
+        speed=names,
+        speed_alternations=int(alternations),
+        notes=tuple(notes),
+    )
+
+
+def _registered() -> list[Any]:
+    from bpda_slam.datasets.registry import list_datasets
+
+    return list(list_datasets())
+
+
 def make_suite(name: str) -> Suite:
     if name == "quick":
         return quick_suite()
     if name == "full":
         return full_suite()
-    raise BenchError(f"unknown suite {name!r} (quick, full, or custom through --datasets ...)")
+    if name == "speed":
+        return speed_suite()
+    raise BenchError(
+        f"unknown suite {name!r} (quick, full, speed, or custom through --datasets ...)"
+    )
 
 
 def total_runs(suite: Suite) -> int:
