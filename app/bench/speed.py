@@ -28,12 +28,16 @@ call's time counted once, in the innermost category that contains it:
 - ``back-end Python``: the rest of the back-end's methods (bookkeeping, estimate reads);
 - ``converged solve``: :meth:`Backend.finalize` after the last frame (its batch solve,
   GTSAM's and Python's parts together);
+- ``map management``: confirmation, merging, expiry and the existence updates;
+  ``loop closure``: the revisit search and the review of closures; ``calibration``: the
+  online noise calibration (its fits, the switch of model);
 - ``records``: the association records; ``sinks per step``: the run-log writer's
   ``on_step`` (pickling each step to its writer process); ``sinks start/end``: its
   ``on_start`` (which waits for the writer process to start), ``on_finish`` and ``close``
   (which waits for the file to be complete);
-- ``other``: everything else (confirmation, merging, expiry, loop-closure review, noise
-  calibration, the step's own bookkeeping).
+- ``other``: everything else (the step's own bookkeeping and what its helpers do inline:
+  pose prediction, drift tracks, the comparison of the trajectory after an update, the
+  ``StepResult``).
 
 Plain run, instrumented run and replay alternate ``alternations`` times in one process; the
 report gives medians (the machine is shared: compare only within one suite run).
@@ -61,6 +65,9 @@ CATEGORIES = (
     "back-end GTSAM",
     "back-end Python",
     "converged solve",
+    "map management",
+    "loop closure",
+    "calibration",
     "records",
     "sinks per step",
     "sinks start/end",
@@ -177,6 +184,9 @@ def _instrument(est: Any, writer: Any, prof: SplitProfiler) -> None:
         "back-end Python",
     )
     prof.patch(be, ("finalize",), "converged solve")
+    prof.patch(est, ("_confirm", "_merge", "_expire", "_existence_changes"), "map management")
+    prof.patch(est, ("_revisit", "_review_closures"), "loop closure")
+    prof.patch(est, ("_calibrate_online", "_fit", "_switch"), "calibration")
     prof.patch(est, ("_record",), "records")
     prof.patch(writer, ("on_step",), "sinks per step")
     prof.patch(writer, ("on_start", "on_finish", "close"), "sinks start/end")
@@ -192,6 +202,7 @@ def timed_run(dataset: Any, config: Any, log: Path, instrumented: bool) -> dict[
     from bpda_slam.datasets.runlog import RunLogWriter
 
     out: dict[str, Any] = {}
+    k0 = _children_cpu()
     c0, t0 = time.process_time(), time.perf_counter()
     est = Estimator(config, dataset.class_names, dataset.sensor)
     writer = RunLogWriter(log)
@@ -211,6 +222,7 @@ def timed_run(dataset: Any, config: Any, log: Path, instrumented: bool) -> dict[
         writer.close()
     out["wall_s"] = time.perf_counter() - t0
     out["cpu_s"] = time.process_time() - c0
+    out["writer_cpu_s"] = _children_cpu() - k0
     out["trajectory"] = summary.trajectory
     out["landmarks"] = np.array([lm.mean for lm in summary.landmarks]).reshape(-1, 3)
     if instrumented:
@@ -221,6 +233,15 @@ def timed_run(dataset: Any, config: Any, log: Path, instrumented: bool) -> dict[
         out["recording"] = rec
         out["backend"] = est.backend
     return out
+
+
+def _children_cpu() -> float:
+    """CPU seconds of this process's finished child processes (the run-log writer's, once
+    ``close`` has waited for it)."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def _final_difference(backend: Any, final: Any) -> float:
@@ -300,6 +321,7 @@ def measure_speed(
         "alternations": alternations,
         "run_s": [p["wall_s"] for p in plain],
         "run_cpu_s": [p["cpu_s"] for p in plain],
+        "writer_cpu_s": [p["writer_cpu_s"] for p in plain],
         "instrumented_s": [b["wall_s"] for b in inst],
         "floor_s": [f["wall_s"] for f in floors],
         "floor_cpu_s": [f["cpu_s"] for f in floors],
@@ -374,20 +396,24 @@ def speed_md(
         "recorded GTSAM calls replayed alone into fresh iSAM2 objects), alternated "
         f"{n} time(s) in one process; ratio = run / floor (the target is <= "
         f"{TARGET_RATIO:g}). 'CPU ratio': the same with this process's CPU time (the run-log "
-        "writer's own process left out). 'replay = run': the largest difference between the "
-        "replay's final estimate and the run's; 'same results': the instrumented run's "
-        "trajectory and landmarks equal the plain run's.",
+        "writer's own process left out; its CPU time is the next column). 'replay = run': "
+        "the largest difference between the replay's final estimate and the run's; "
+        "'same results': the instrumented run's trajectory and landmarks equal the plain "
+        "run's.",
         "",
         "![run against floor](speed_floor.png)",
         "",
-        "| data set | frames | run (s) | floor (s) | ratio | CPU ratio | instrumented run (s) "
-        "| replay = run | same results |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| data set | frames | run (s) | floor (s) | ratio | run CPU (s) | floor CPU (s) "
+        "| CPU ratio | writer CPU (s) | instrumented run (s) | replay = run | same results |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         md.append(
             f"| {r['dataset']} | {r['frames']:,} | {r['run_median_s']:.2f} | "
-            f"{r['floor_median_s']:.3f} | **{r['ratio']:.1f}x** | {r['cpu_ratio']:.1f}x | "
+            f"{r['floor_median_s']:.3f} | **{r['ratio']:.1f}x** | "
+            f"{statistics.median(r['run_cpu_s']):.2f} | "
+            f"{statistics.median(r['floor_cpu_s']):.3f} | {r['cpu_ratio']:.1f}x | "
+            f"{statistics.median(r['writer_cpu_s']):.2f} | "
             f"{statistics.median(r['instrumented_s']):.2f} | "
             f"{r['replay_max_difference']:.1e} | {'yes' if r['same_results'] else 'no'} |"
         )

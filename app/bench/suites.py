@@ -154,9 +154,8 @@ class Suite:
     scaling_frames: int = 0
     log_overhead: str | None = None
     log_repeats: int = 1
-    speed: tuple[str, ...] = ()
-    """Data sets timed against their floor (:mod:`.speed`)."""
-    speed_alternations: int = 3
+    speed: tuple[tuple[str, int], ...] = ()
+    """(data set, alternations) timed against the floor (:mod:`.speed`)."""
     timebox_s: float | None = None
     timeboxes: tuple[tuple[str, str, float], ...] = ()
     """(data set prefix, strategy, seconds): a tighter time limit for those runs."""
@@ -240,9 +239,9 @@ class Suite:
                 Strategy.BPDA_GMM.value,
                 self.seeds[0],
                 kind=TaskKind.SPEED,
-                params=(("alternations", self.speed_alternations),),
+                params=(("alternations", n),),
             )
-            for d in self.speed
+            for d, n in self.speed
         ]
 
     def specs(self) -> list[RunSpec]:
@@ -387,11 +386,13 @@ def custom_suite(datasets: Sequence[str], strategies: Sequence[str], seeds: Sequ
 
 
 def speed_suite(
-    datasets: Sequence[str] | None = None, alternations: int = SPEED_ALTERNATIONS
+    datasets: Sequence[str] | None = None,
+    alternations: int = SPEED_ALTERNATIONS,
+    per_dataset: dict[str, int] | None = None,
 ) -> Suite:
     """Each of ``datasets`` (default :data:`SPEED_DATASETS`, those registered here) timed
     against its floor, ``bpda-gmm`` seed 1, run and floor alternated ``alternations`` times
-    (:mod:`.speed`)."""
+    (``per_dataset``: other counts for some data sets) (:mod:`.speed`)."""
     names = SPEED_DATASETS if datasets is None else tuple(datasets)
     if datasets is None:
         known = {i.name for i in _registered()}
@@ -399,9 +400,12 @@ def speed_suite(
         names = tuple(d for d in names if d in known)
     else:
         missing = []
+    counts = {d: int((per_dataset or {}).get(d, alternations)) for d in names}
     notes = [
         "Speed: a plain run, an instrumented (recorded) run and the floor (the recording "
-        f"replayed) alternate {alternations} time(s) per data set in one process; medians.",
+        "replayed) alternate per data set in one process ("
+        + ", ".join(f"{d}: {n}x" for d, n in counts.items())
+        + "); medians.",
     ]
     if missing:
         notes.append(f"Not registered here, left out: {', '.join(missing)}.")
@@ -409,8 +413,7 @@ def speed_suite(
         name="speed",
         seeds=(1,),
         comparison=(),
-        speed=names,
-        speed_alternations=int(alternations),
+        speed=tuple(counts.items()),
         notes=tuple(notes),
     )
 
