@@ -343,9 +343,11 @@ def measure_speed(
 def plot_speed(rows: list[dict[str, Any]], path: Path) -> None:
     """Stacked bars per data set in multiples of its floor: the instrumented run's split
     and, beside it, the floor's parts; the target ratio as a dashed line."""
-    from .plots import _plt
+    import matplotlib
 
-    plt = _plt()
+    matplotlib.use("Agg")  # headless, as the report's other plots (.plots)
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(1.9 * len(rows) + 3.2, 4.6))
     cmap = plt.get_cmap("tab20")
     x = np.arange(len(rows), dtype=float)
