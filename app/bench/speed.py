@@ -341,46 +341,63 @@ def measure_speed(
 
 # ------------------------------------------------------------------------------- report
 def plot_speed(rows: list[dict[str, Any]], path: Path) -> None:
-    """Stacked bars per data set in multiples of its floor: the instrumented run's split
-    and, beside it, the floor's parts; the target ratio as a dashed line."""
+    """Stacked bars per data set in multiples of its floor: the run (height: its ratio to
+    the floor; stacked: the instrumented run's split, as shares) and beside it the floor
+    (height 1; stacked: its parts, as shares); the target ratio as a dashed line."""
     import matplotlib
 
     matplotlib.use("Agg")  # headless, as the report's other plots (.plots)
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(1.9 * len(rows) + 3.2, 4.6))
-    cmap = plt.get_cmap("tab20")
+    fig, ax = plt.subplots(figsize=(1.9 * len(rows) + 3.4, 4.6))
     x = np.arange(len(rows), dtype=float)
     w = 0.38
-    for k, cat in enumerate(CATEGORIES):
-        bottoms = [sum(r["split_s"][c] for c in CATEGORIES[:k]) / r["floor_median_s"] for r in rows]
-        heights = [r["split_s"][cat] / r["floor_median_s"] for r in rows]
-        ax.bar(x - w / 2, heights, w, bottom=bottoms, color=cmap(k), label=cat)
-    names = [p for p, _ in FLOOR_PARTS]
-    for k, part in enumerate(names):
-        bottoms = [
-            sum(r["floor_parts_s"][p] for p in names[:k]) / r["floor_median_s"] for r in rows
+
+    def stack(offset: float, parts: list[str], key: str, height: list[float], colors: Any) -> None:
+        shares = [
+            np.array([r[key][p] for p in parts]) / sum(r[key][p] for p in parts) for r in rows
         ]
-        heights = [r["floor_parts_s"][part] / r["floor_median_s"] for r in rows]
-        ax.bar(
-            x + w / 2,
-            heights,
-            w,
-            bottom=bottoms,
-            color=plt.get_cmap("Greys")(0.3 + 0.13 * k),
-            edgecolor="0.3",
-            lw=0.4,
-            label=f"floor: {part}",
-        )
-    ax.axhline(TARGET_RATIO, color="r", ls="--", lw=1, label=f"target {TARGET_RATIO:g}x floor")
+        bottom = np.zeros(len(rows))
+        for k, part in enumerate(parts):
+            h = np.array([sh[k] for sh in shares]) * np.asarray(height)
+            ax.bar(
+                x + offset,
+                h,
+                w,
+                bottom=bottom,
+                color=colors(k),
+                label=part,
+                edgecolor="white",
+                lw=0.3,
+            )
+            bottom += h
+
+    tab20 = plt.get_cmap("tab20")
+    stack(-w / 2, list(CATEGORIES), "split_s", [r["ratio"] for r in rows], tab20)
+    greys = plt.get_cmap("Greys")
+    names = [p for p, _ in FLOOR_PARTS]
+    stack(w / 2, names, "floor_parts_s", [1.0] * len(rows), lambda k: greys(0.25 + 0.15 * k))
+    handles, labels = ax.get_legend_handles_labels()
+    labels = labels[: len(CATEGORIES)] + [f"floor: {n}" for n in names]
+    ax.axhline(TARGET_RATIO, color="r", ls="--", lw=1)
+    ax.text(x[0] - w, TARGET_RATIO, f"target {TARGET_RATIO:g}x", color="r", va="bottom", fontsize=7)
     ax.set_xticks(x, [f"{r['dataset']}\n(run | floor)" for r in rows], fontsize=8)
-    ax.set_ylabel("time / floor (instrumented run, median alternation)")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3, axis="y", which="both")
-    ax.legend(fontsize=6.5, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    ax.set_ylabel("time / floor (wall clock, medians)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(
+        handles[: len(labels)], labels, fontsize=6.5, loc="center left", bbox_to_anchor=(1.0, 0.5)
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def updates_ratio(row: dict[str, Any]) -> float:
+    """The plain run's median wall time over its floor's updates and batch solve alone (the
+    median-time replay's; module docstring)."""
+    parts = row["floor_parts_s"]
+    core = parts["update"] + parts["batch solve"]
+    return row["run_median_s"] / core if core > 0 else float("nan")
 
 
 def speed_md(
@@ -391,13 +408,15 @@ def speed_md(
     if not rows:
         return md + [f"- {f}" for f in failed] + [""]
     plot_speed(rows, out_dir / "speed_floor.png")
-    n = rows[0]["alternations"]
     md += [
         "Per data set: the median wall time of a plain run (`bpda-slam run DATASET --log`, "
         "without opening the data set and without metrics) and of its floor (the run's "
         "recorded GTSAM calls replayed alone into fresh iSAM2 objects), alternated "
-        f"{n} time(s) in one process; ratio = run / floor (the target is <= "
-        f"{TARGET_RATIO:g}). 'CPU ratio': the same with this process's CPU time (the run-log "
+        "('alt.' times) in one process; ratio = run / floor (the target is <= "
+        f"{TARGET_RATIO:g}); 'ratio to updates': the run against the floor's updates and "
+        "batch solve alone (without the deltas and estimates the back-end reads after each "
+        "update). The plot stacks each run's bar by the shares of the split below. "
+        "'CPU ratio': the same with this process's CPU time (the run-log "
         "writer's own process left out; its CPU time is the next column). 'replay = run': "
         "the largest difference between the replay's final estimate and the run's; "
         "'same results': the instrumented run's trajectory and landmarks equal the plain "
@@ -405,14 +424,16 @@ def speed_md(
         "",
         "![run against floor](speed_floor.png)",
         "",
-        "| data set | frames | run (s) | floor (s) | ratio | run CPU (s) | floor CPU (s) "
-        "| CPU ratio | writer CPU (s) | instrumented run (s) | replay = run | same results |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| data set | frames | alt. | run (s) | floor (s) | ratio | ratio to updates "
+        "| run CPU (s) | floor CPU (s) | CPU ratio | writer CPU (s) | instrumented run (s) "
+        "| replay = run | same results |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         md.append(
-            f"| {r['dataset']} | {r['frames']:,} | {r['run_median_s']:.2f} | "
-            f"{r['floor_median_s']:.3f} | **{r['ratio']:.1f}x** | "
+            f"| {r['dataset']} | {r['frames']:,} | {r['alternations']} | "
+            f"{r['run_median_s']:.2f} | {r['floor_median_s']:.3f} | **{r['ratio']:.1f}x** | "
+            f"{updates_ratio(r):.1f}x | "
             f"{statistics.median(r['run_cpu_s']):.2f} | "
             f"{statistics.median(r['floor_cpu_s']):.3f} | {r['cpu_ratio']:.1f}x | "
             f"{statistics.median(r['writer_cpu_s']):.2f} | "
