@@ -55,7 +55,8 @@ QR fails too. ``"CHOLESKY"`` and ``"QR"`` fix one factorisation for the whole ru
 Modules: :mod:`.backend` (the class and the graph-building calls), :mod:`.registry` (the
 factors' registry), :mod:`.incremental` (the iSAM2 update), :mod:`.recovery` (rebuilds and
 recovery), :mod:`.solve` (the converged solve), :mod:`.closure` (loop-closure factors),
-:mod:`.estimates` (reading the estimate).
+:mod:`.estimates` (reading the estimate), :mod:`.recording` (an opt-in record of every GTSAM
+call, and its replay alone: the floor of a run's cost).
 """
 
 from __future__ import annotations
