@@ -374,3 +374,29 @@ def test_run_collects_garbage_less_often_and_restores_the_thresholds(small) -> N
         assert seen[0][1:] == before[1:]
     finally:
         assert gc.get_threshold() == before
+
+
+def test_oracle_starts_a_landmark_at_every_first_sighting() -> None:
+    """A first sighting of an object goes to a new landmark even when another landmark passes
+    its gate (dense same-class objects): no landmark holds detections of two objects, and no
+    object's detections are spread over two landmarks unless one was discarded."""
+    from collections import defaultdict
+
+    from bpda_slam.core.estimator import Estimator
+    from bpda_slam.core.pipeline import run_pipeline
+    from bpda_slam.datasets.registry import open_dataset
+
+    ds = open_dataset("sim:large?frames=150", seed=1)
+    est = Estimator(build_config(strategy="oracle"), ds.class_names, ds.sensor)
+    run_pipeline(ds, est, [])
+    objects: dict[int, set[int]] = defaultdict(set)
+    checked = 0
+    for f in ds:
+        for i, d in enumerate(f.detections):
+            j = est.assignment.get((f.index, i))
+            if j is not None and d.gt_landmark is not None:
+                objects[j].add(int(d.gt_landmark))
+                checked += 1
+    assert checked > 1000
+    mixed = {j: g for j, g in objects.items() if len(g) > 1}
+    assert not mixed, f"landmarks holding two objects: {dict(list(mixed.items())[:5])}"

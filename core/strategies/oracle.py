@@ -33,8 +33,13 @@ class OracleStrategy:
         if j is not None and j in exclude:
             j = None
         g = ctx.gate(det, exclude, only=j)
-        # the ground-truth landmark when it exists (the only candidate), else "new"
-        return hard_hypotheses(ctx, det, g, lambda log_lik, C: 0, det.gt_landmark is None)
+        # the ground-truth landmark when it exists (then the only candidate), else "new": a
+        # first sighting starts its own landmark even when others pass its gate (they stay
+        # in the record as candidates)
+        pick_new = j is None
+        return hard_hypotheses(
+            ctx, det, g, lambda log_lik, C: C if pick_new else 0, det.gt_landmark is None
+        )
 
     def associate(self, ctx: FrameContext, dets: Sequence[DetectionInput]) -> list[Hypotheses]:
         return score_each(self, ctx, dets)
