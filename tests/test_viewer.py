@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers.viewer import ready_session
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -111,13 +112,6 @@ def viewer(run: dict[str, Any]) -> ViewerHandle:
     handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=False)
     yield handle
     handle.stop()
-
-
-def _session(handle: ViewerHandle, n: int = 1) -> Any:
-    s = handle.app.wait_for_clients(n)[-1]
-    assert s.ready.wait(30), "the session did not finish building"
-    assert s.worker.idle(30)
-    return s
 
 
 # ----------------------------------------------------------------------------- models
@@ -554,7 +548,7 @@ def test_metrics_of_a_log_without_them_match_the_run_composition(
 
 def test_scrub_draws_the_newest_frame(viewer: ViewerHandle) -> None:
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         slider = c.element("Frame")
         assert c.props(slider)["max"] == 79
         marks = c.wait_for(
@@ -575,7 +569,7 @@ def test_scrub_draws_the_newest_frame(viewer: ViewerHandle) -> None:
 
 def test_step_play_and_jump_buttons(viewer: ViewerHandle, log_model: LogRun) -> None:
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         slider = c.element("Frame")
         c.set_value(slider, 10)
         c.html_containing("<b>frame 10</b>")
@@ -603,7 +597,7 @@ def test_step_play_and_jump_buttons(viewer: ViewerHandle, log_model: LogRun) -> 
 def test_click_detection_and_landmark(viewer: ViewerHandle, log_model: LogRun) -> None:
     frame = log_model.ambiguous_frames()[0]
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         c.set_value(c.element("Frame"), frame)
         c.html_containing(f"<b>frame {frame}</b>")
         assert s.worker.idle(10)
@@ -640,7 +634,7 @@ def test_click_detection_and_landmark(viewer: ViewerHandle, log_model: LogRun) -
 
 def test_pick_from_lists(viewer: ViewerHandle, log_model: LogRun) -> None:
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         amb = c.element(f"Ambiguous ({len(log_model.index.ambiguous)})")
         options = c.wait_for(lambda: c.gui[amb]["props"].get("options"))
         ent = [float(o.split("H=")[1].split(" ")[0]) for o in options[1:]]
@@ -667,9 +661,9 @@ def test_pick_from_lists(viewer: ViewerHandle, log_model: LogRun) -> None:
 
 def test_two_clients_scrub_and_select_independently(viewer: ViewerHandle) -> None:
     with ProtocolClient(viewer.port) as a:
-        sa = _session(viewer, 1)
+        sa = ready_session(viewer, 1)
         with ProtocolClient(viewer.port) as b:
-            sb = _session(viewer, 2)
+            sb = ready_session(viewer, 2)
             assert sa is not sb
             a.set_value(a.element("Frame"), 12)
             b.set_value(b.element("Frame"), 55)
@@ -692,7 +686,7 @@ def test_scrub_timing_is_bounded(viewer: ViewerHandle) -> None:
 
 def test_layer_toggles_hide_nodes(viewer: ViewerHandle) -> None:
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         box = c.element("Ground truth")
         c.set_value(box, False)
         c.wait_for(lambda: not s.layers.flags.ground_truth)
@@ -704,7 +698,7 @@ def test_tempering_toggle_reruns_and_caches(run: dict[str, Any]) -> None:
     handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=True)
     try:
         with ProtocolClient(handle.port) as c:
-            s = _session(handle)
+            s = ready_session(handle)
             base = s.variant
             temper = c.element("Tempering")
             t0 = time.monotonic()
@@ -741,7 +735,7 @@ def test_demo_streams_live_then_stays_open() -> None:
     )
     try:
         with ProtocolClient(handle.port) as c:
-            s = _session(handle)
+            s = ready_session(handle)
             c.wait_for(lambda: s.follow or handle.model.finished, timeout=10)
             assert handle.wait_finished(120)
             c.html_containing("40 frames, finished", timeout=20)
@@ -788,7 +782,7 @@ def test_a_user_who_scrubbed_while_the_log_is_read_stays_where_they_went(
     handle = serve_log(run["path"], port=0, block=False, announce=False, prewarm=False)
     try:
         with ProtocolClient(handle.port) as c:
-            s = _session(handle)
+            s = ready_session(handle)
             c.html_containing("reading the log:", timeout=20)
             c.set_value(c.element("Frame"), 3)
             c.html_containing("<b>frame 3</b>", timeout=20)
@@ -836,7 +830,7 @@ def test_a_browser_that_connects_before_the_log_is_open_gets_its_session(
             handle = serve_log(
                 run["path"], block=False, announce=False, prewarm=False, server=server
             )
-            s = _session(handle)
+            s = ready_session(handle)
             notice = [m for m in c.messages if "bpda-opening" in str(m.get("props", ""))]
             assert notice, "the browser saw no notice while the log was opening"
             c.html_containing("<b>frame ", timeout=20)

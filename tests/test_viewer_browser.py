@@ -21,13 +21,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers.viewer import CHROMIUM, aim_at_detection, chromium, write_log
 
-from bpda_slam.app.bench.viewer import CHROMIUM_FLAGS, VIEWPORT
+from bpda_slam.app.bench.viewer import VIEWPORT
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"
-CHROMIUM = Path("/usr/bin/chromium")
-FLAGS = list(CHROMIUM_FLAGS)  # NOTES.md, shared with ``bpda-slam bench-viewer``
 SPEC = "sim:aliased?frames=60&spacing=0.5"
 """Small on purpose: software WebGL (SwiftShader) is slow."""
 
@@ -45,21 +44,6 @@ def _record_timing(key: str, seconds: float) -> None:
     (ARTIFACTS / "viewer-timings.json").write_text(json.dumps(TIMINGS, indent=2) + "\n")
 
 
-def write_log(spec: str, path: Path) -> Path:
-    """Run BPDA-GMM over ``spec`` and write its run log to ``path``."""
-    from bpda_slam.core.config import Config
-    from bpda_slam.core.estimator import Estimator
-    from bpda_slam.core.pipeline import run_pipeline
-    from bpda_slam.datasets.registry import open_dataset
-    from bpda_slam.datasets.runlog import RunLogWriter
-
-    ds = open_dataset(spec)
-    writer = RunLogWriter(path)
-    run_pipeline(ds, Estimator(Config(), ds.class_names, ds.sensor), [writer])
-    writer.close()
-    return path
-
-
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_log(SPEC, tmp_path_factory.mktemp("browser") / "small.mcap")
@@ -67,12 +51,8 @@ def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright  # a dev dependency: fail loudly if absent
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture(scope="module")
@@ -284,13 +264,10 @@ def make_docs_screenshots(docs: Path = ROOT / "docs") -> list[Path]:
     an ambiguous decision inspected on a noisier office."""
     import tempfile
 
-    from playwright.sync_api import sync_playwright
-
     from bpda_slam.viewer.app import serve_log
 
     first, inspected = docs / "viewer-first-view.png", docs / "viewer.png"
-    with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+    with tempfile.TemporaryDirectory() as tmp, chromium() as b:
         log = write_log("sim:office", Path(tmp) / "office.mcap")
         handle = serve_log(log, port=0, block=False, announce=False, prewarm=False)
         try:
@@ -311,18 +288,11 @@ def make_docs_screenshots(docs: Path = ROOT / "docs") -> list[Path]:
             assert s.worker.idle(30)
             z = np.asarray(rec.position_world)
             pose = handle.model.frame_view(rec.frame).T_world_body[:3, 3]
-            mid = 0.5 * (z + pose)
-            dist = max(float(np.linalg.norm(z - pose)), 3.0)
-            away = (mid - pose) / max(float(np.linalg.norm(mid - pose)), 1e-6)
-            s.client.camera.position = tuple(
-                mid - 0.9 * dist * away + np.array([0.0, 0.0, 0.9 * dist])
-            )
-            s.client.camera.look_at = tuple(mid)
+            aim_at_detection(s.client, z, pose)
             time.sleep(8.0)
             page.screenshot(path=str(inspected))
         finally:
             handle.stop()
-        b.close()
     return [first, inspected]
 
 

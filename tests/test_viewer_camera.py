@@ -12,14 +12,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers.viewer import ready_session, write_log
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bpda_slam.core.config import Config
-from bpda_slam.core.estimator import Estimator
-from bpda_slam.core.pipeline import run_pipeline
-from bpda_slam.datasets.registry import open_dataset
-from bpda_slam.datasets.runlog import RunLogWriter
 from bpda_slam.viewer.app import ViewerHandle, serve_log
 from bpda_slam.viewer.camera import (
     MIN_LANDMARK_PIXELS,
@@ -179,12 +175,7 @@ def test_the_director_tells_its_own_moves_from_the_users() -> None:
 
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("camera") / "small.mcap"
-    ds = open_dataset(SPEC)
-    writer = RunLogWriter(path)
-    run_pipeline(ds, Estimator(Config(), ds.class_names, ds.sensor), [writer])
-    writer.close()
-    return path
+    return write_log(SPEC, tmp_path_factory.mktemp("camera") / "small.mcap")
 
 
 @pytest.fixture()
@@ -192,12 +183,6 @@ def viewer(small_log: Path) -> Iterator[ViewerHandle]:
     handle = serve_log(small_log, port=0, block=False, announce=False, prewarm=False)
     yield handle
     handle.stop()
-
-
-def _session(handle: ViewerHandle) -> Any:
-    s = handle.app.wait_for_clients(1)[-1]
-    assert s.ready.wait(30) and s.worker.idle(30)
-    return s
 
 
 def _camera(s: Any) -> CameraPose:
@@ -226,7 +211,7 @@ def test_the_follow_view_keeps_the_users_orbit_and_zoom() -> None:
 
 def test_the_camera_follows_the_robot_until_the_user_moves_it(viewer: ViewerHandle) -> None:
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         model = s.variant.model
         radius = s._radius
         lo, hi = s._bounds
@@ -280,7 +265,7 @@ def test_the_camera_follows_the_robot_until_the_user_moves_it(viewer: ViewerHand
 
 def test_the_camera_buttons_and_keys(viewer: ViewerHandle) -> None:
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         lo, hi = s._bounds
         buttons = c.element("Camera")
         c.click_button(buttons, "whole map")

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import pytest
 from helpers.compare_logs import PAIR_SPEC, expected_disagreements, run_logs
-from test_viewer_browser import ARTIFACTS, CHROMIUM, FLAGS, open_page, wait_frame
+from helpers.viewer import CHROMIUM, aim_at_detection, chromium
+from test_viewer_browser import ARTIFACTS, open_page, wait_frame
 
 from bpda_slam.viewer.compare import SortBy, serve_pair
 from bpda_slam.viewer.compare_diff import sort_disagreements
@@ -43,12 +44,8 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 def _final(page: Any, side: str) -> int | None:
@@ -153,14 +150,11 @@ def make_docs_screenshot(out: Path = ROOT / "docs" / "viewer-compare.png") -> Pa
     the entry with the largest weight difference inspected."""
     import tempfile
 
-    from playwright.sync_api import sync_playwright
-
     with tempfile.TemporaryDirectory() as tmp:
         logs = run_logs("sim:clutter?frames=300", Path(tmp))
         handle = serve_pair(logs["bpda-gmm"], logs["nn"], port=0, block=False, announce=False)
         try:
-            with sync_playwright() as p:
-                b = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+            with chromium() as b:
                 page = open_page(b, handle.url)
                 page.set_viewport_size({"width": 1600, "height": 1000})
                 page.get_by_role("button", name=SortBy.WEIGHT.value).click()
@@ -174,18 +168,9 @@ def make_docs_screenshot(out: Path = ROOT / "docs" / "viewer-compare.png") -> Pa
                 assert s.worker.idle(30)
                 view = handle.model.frame_view(d.frame)
                 rec = next(r for r in view.associations if r.index == d.index)
-                z = np.asarray(rec.position_world)
-                pose = view.T_world_body[:3, 3]
-                mid = 0.5 * (z + pose)
-                dist = max(float(np.linalg.norm(z - pose)), 3.0)
-                away = (mid - pose) / max(float(np.linalg.norm(mid - pose)), 1e-6)
-                s.client.camera.position = tuple(
-                    mid - 0.9 * dist * away + np.array([0.0, 0.0, 0.9 * dist])
-                )
-                s.client.camera.look_at = tuple(mid)
+                aim_at_detection(s.client, np.asarray(rec.position_world), view.T_world_body[:3, 3])
                 time.sleep(8.0)
                 page.screenshot(path=str(out))
-                b.close()
         finally:
             handle.stop()
     return out

@@ -11,12 +11,8 @@ from types import SimpleNamespace
 from typing import Any
 
 import pytest
+from helpers.viewer import ready_session, write_log
 
-from bpda_slam.core.config import Config
-from bpda_slam.core.estimator import Estimator
-from bpda_slam.core.pipeline import run_pipeline
-from bpda_slam.datasets.registry import open_dataset
-from bpda_slam.datasets.runlog import RunLogWriter
 from bpda_slam.viewer.app import ViewerHandle, metrics_table_html, serve_log
 from bpda_slam.viewer.estimator_runs import Toggles, Variant
 from bpda_slam.viewer.inspector import EMPTY_ASSOCIATION
@@ -27,12 +23,7 @@ SPEC = "sim:aliased?frames=60&spacing=0.5"
 
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("fixes") / "small.mcap"
-    ds = open_dataset(SPEC)
-    writer = RunLogWriter(path)
-    run_pipeline(ds, Estimator(Config(), ds.class_names, ds.sensor), [writer])
-    writer.close()
-    return path
+    return write_log(SPEC, tmp_path_factory.mktemp("fixes") / "small.mcap")
 
 
 @pytest.fixture()
@@ -40,12 +31,6 @@ def viewer(small_log: Path) -> Iterator[ViewerHandle]:
     handle = serve_log(small_log, port=0, block=False, announce=False, prewarm=True)
     yield handle
     handle.stop()
-
-
-def _session(handle: ViewerHandle) -> Any:
-    s = handle.app.wait_for_clients(1)[-1]
-    assert s.ready.wait(30) and s.worker.idle(30)
-    return s
 
 
 def _ambiguous_in_the_middle(s: Any) -> Any:
@@ -59,7 +44,7 @@ def _ambiguous_in_the_middle(s: Any) -> Any:
 
 def test_a_rerun_keeps_the_frame_and_the_detection_inspected(viewer: ViewerHandle) -> None:
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         base = s.variant
         rec = _ambiguous_in_the_middle(s)
         c.set_value(c.element("Frame"), rec.frame)
@@ -84,7 +69,7 @@ def test_a_rerun_keeps_the_frame_and_the_detection_inspected(viewer: ViewerHandl
 
 def test_none_in_the_detection_list_clears_the_selection(viewer: ViewerHandle) -> None:
     with ProtocolClient(viewer.port) as c:
-        s = _session(viewer)
+        s = ready_session(viewer)
         rec = _ambiguous_in_the_middle(s)
         c.set_value(c.element("Frame"), rec.frame)
         c.html_containing(f"<b>frame {rec.frame}</b>")

@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_viewer_browser import ARTIFACTS, CHROMIUM, session_of, write_log
+from helpers.viewer import CHROMIUM, chromium, write_log
+from test_viewer_browser import ARTIFACTS, session_of
 
 OFFICE = "sim:office"
 """The default world, whole: the acceptance is about its first view."""
@@ -42,13 +43,8 @@ def office_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-    from test_viewer_browser import FLAGS
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture(scope="module")
