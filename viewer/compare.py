@@ -71,19 +71,24 @@ def serve_pair(
     B.mcap``): A's map with B as the ghost, one timeline, the metrics of both and the
     detections they associated differently.
 
-    The server starts first (or is ``server``, from :func:`.server.start_server`) and the
-    URL is announced before the logs are read. Raises :class:`PairError` (a ``ValueError``)
-    naming both files when they are not runs of the same inputs, or ``RunLogError`` (a
-    ``ValueError``) for a file that is not a run log; the server is stopped then."""
+    The two logs are compared first, so a pair that is refused never gets a server or a URL;
+    then the server starts (or ``server``, from :func:`.server.start_server`, shows a notice
+    while the comparison runs) and the URL is announced before the logs are indexed. Raises
+    :class:`PairError` (a ``ValueError``) naming both files when they are not runs of the same
+    inputs, or ``RunLogError`` (a ``ValueError``) for a file that is not a run log; a given
+    ``server`` is stopped then."""
     pa, pb = Path(path_a), Path(path_b)
+    comparison = None
     if server is None:
+        comparison = build_comparison(pa, pb)
         server = start_server(host, port, f"bpda-slam · {pa.name} vs {pb.name}")
         if announce:
             announce_url(server, f"{pa} vs {pb}")
     notice = show_notice(server, f"comparing {pa.name} and {pb.name}…")
     model_a = model_b = None
     try:
-        comparison = build_comparison(pa, pb)
+        if comparison is None:
+            comparison = build_comparison(pa, pb)
         model_a = LogRun(pa, defer=READ_DEFER_S)
         model_b = LogRun(pb, defer=READ_DEFER_S)
     except BaseException:

@@ -3,7 +3,6 @@ viewer) and ``serve`` (the HTTP service)."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import shutil
 import tempfile
@@ -134,28 +133,12 @@ def _view_pair(a: Path, b: Path, host: str, port: int) -> None:
     for path in (a, b):
         require(path, RUN_LOG, frozenset({Kind.RUN_LOG, Kind.MCAP}), hint)
     from bpda_slam.viewer.compare import serve_pair
-    from bpda_slam.viewer.compare_inputs import PairError, check_same_inputs, input_identity
-    from bpda_slam.viewer.server import announce, start_server
-
-    try:  # refused before a URL is printed (serve_pair checks again: it is a library call)
-        check_same_inputs(input_identity(a), input_identity(b))
-    except PairError as exc:
-        fail(str(exc))
 
     stop_on_sigterm()
-    server = start_server(host, port, f"bpda-slam · {a.name} vs {b.name}")
-    announce(server, f"{a} vs {b}")
-    try:
-        serve_pair(a, b, server=server)
+    try:  # compares the logs before it starts a server and prints the URL
+        serve_pair(a, b, host=host, port=port)
     except ValueError as exc:
-        _stop_quietly(server)
         fail(str(exc))
-
-
-def _stop_quietly(server: object) -> None:
-    """Stop a viser server that may already be stopped by the function that failed."""
-    with contextlib.suppress(Exception):  # already stopped is fine: the error is the news
-        server.stop()  # type: ignore[attr-defined]
 
 
 @app.command("demo")
