@@ -6,6 +6,7 @@ damage; the size grows about linearly with the frames."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -703,6 +704,11 @@ class KilledRun:
                         child.send_signal(signal.SIGKILL)
                     break
             child.wait(timeout=60)
+            # the frames it reported between our last read and the signal's arrival
+            for line in child.stdout:
+                with contextlib.suppress(json.JSONDecodeError):  # a line cut by the kill
+                    msg = json.loads(line)
+                    self.reports[msg["frame"]] = msg
         finally:
             if child.poll() is None:
                 os.killpg(child.pid, signal.SIGKILL)
@@ -715,7 +721,11 @@ class KilledRun:
                 time.sleep(0.1)
 
     def check(self, killed: rl.RunLog) -> None:
-        for t in range(killed.num_frames):
+        """Every logged frame holds what the run reported for it; only the last may have no
+        report (the kill came between the writer taking it and the report)."""
+        reported = [t for t in range(killed.num_frames) if t in self.reports]
+        assert len(reported) >= killed.num_frames - 1
+        for t in reported:
             st = killed.state_at(t)
             np.testing.assert_allclose(st.T_world_body, self.reports[t]["T"], atol=1e-4)
             want = {int(j): m for j, m in self.reports[t]["landmarks"].items()}
@@ -738,7 +748,10 @@ def test_sigkill_mid_run(log: rl.RunLog, tmp_path: Path) -> None:
     with open_log(only_run.path) as killed:
         assert killed.truncated is None and not killed.complete
         assert killed.metrics is None and killed.converged is None
-        assert KILL_AFTER <= killed.num_frames <= KILL_AFTER + 1
+        # every frame the writer was handed: each one reported, and at most one more that
+        # it took before the kill came between taking it and the report
+        handed = max(only_run.reports) + 1
+        assert KILL_AFTER <= handed <= killed.num_frames <= handed + 1
         only_run.check(killed)
     with open_log(both.path) as killed:
         assert killed.truncated is not None and "byte offset" in killed.truncated
